@@ -1,0 +1,35 @@
+"""ehs_jax: a differentiable, batched JAX simulator of electro-hydraulic servo
+systems under nonlinear adaptive robust control (ARC).
+
+Call :func:`enable_x64` once at program start; simulation is meant for float64.
+"""
+
+from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
+from .disturbances import ConstantDisturbance, SinusoidalDisturbance
+from .integrators import rk4_stability, rk4_step
+from .metrics import rms
+from .params import ARCGains, Bounds, PIDGains, PlantParams, default_bounds, replace, theta_from_plant
+from .pid import pid_control
+from .plant import friction, load_flow, load_flow_gain, plant_rhs, plant_rhs_full
+from .precision import enable_x64, x64_enabled
+from .projection import smooth_projection
+from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
+from .simulate import CONTROLLERS, LoopState, Solution, Status, resolve_controller, simulate
+from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",
+    "ConstantDisturbance", "SinusoidalDisturbance",
+    "rk4_stability", "rk4_step",
+    "rms",
+    "ARCGains", "Bounds", "PIDGains", "PlantParams", "default_bounds", "replace", "theta_from_plant",
+    "pid_control",
+    "friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full",
+    "enable_x64", "x64_enabled",
+    "smooth_projection",
+    "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",
+    "CONTROLLERS", "LoopState", "Solution", "Status", "resolve_controller", "simulate",
+    "filter_coefficients", "initial_planning_error", "reference_with_filter",
+]

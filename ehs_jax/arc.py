@@ -1,0 +1,289 @@
+"""The adaptive robust control law of the paper, eq. (10)-(47).
+
+The law is written exactly as published (with the design notes' corrections)
+as three nested functions of the measured "point"
+P = (x, xi, theta_hat, r):
+
+* :func:`_step1` -- z2 (10) and the virtual control alpha2 for x3 (12), (16);
+* :func:`_step2` -- z3, the virtual control alpha3 for the load flow Q_L
+  (27)-(32): Q_L, not x_v, is the virtual control, which side-steps the
+  non-smooth sgn(x_v) of (3);
+* :func:`_step3` -- z4, the actual control u (41)-(46) and the adaptation law (47).
+
+Every partial derivative of alpha2 and alpha3 -- with respect to x2, x3 and
+theta_hat, and the calculable time derivatives alpha2c', alpha3c' of (23),
+(38) -- comes from forward-mode autodiff (:func:`_partials`); nothing is
+derived by hand.  A calculable derivative is a single directional derivative
+along the *calculable flow* (:func:`_calculable_flow`):
+(x2, x2_hat', x3_hat', ., e1, 0, x1d' ... x1d'''').
+
+The comparison controllers are configurations of this one law
+(:class:`ARCConfig`): DRC turns adaptation off, AC turns the robust terms off,
+nominal backstepping turns both off.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .params import ARCGains, Bounds, PlantParams
+from .plant import friction, load_flow, load_flow_gain
+from .projection import smooth_projection
+
+__all__ = ["ARCConfig", "ARC", "DRC", "AC", "NOMINAL", "ARC_PRACTICAL", "arc_control", "lyapunov_V4"]
+
+Array = Any
+
+# The controller divides by g3: keep its pressure drop at least this fraction of Ps.
+_MIN_DROP_FRACTION = 1e-6
+
+
+class ARCConfig(NamedTuple):
+    """Which parts of the ARC law are active; numbers, so they can be traced.
+
+    adaptation: multiplies Gamma (1 = adaptive, 0 = fixed estimates).
+    theory_robust: weight of the theory-conformant h_i = right sides of (15), (31), (45).
+    practical_robust: weight of the constant robust gains, h_i = 4 k_is.
+    """
+
+    adaptation: Array = 1.0
+    theory_robust: Array = 1.0
+    practical_robust: Array = 0.0
+
+
+ARC = ARCConfig(1.0, 1.0, 0.0)
+"""Adaptive robust control, theory-conformant robust terms (the paper)."""
+DRC = ARCConfig(0.0, 1.0, 0.0)
+"""Deterministic robust control: the same law with adaptation off."""
+AC = ARCConfig(1.0, 0.0, 0.0)
+"""Adaptive backstepping without robust terms."""
+NOMINAL = ARCConfig(0.0, 0.0, 0.0)
+"""Nominal backstepping: no adaptation, no robust terms."""
+ARC_PRACTICAL = ARCConfig(1.0, 0.0, 1.0)
+"""ARC with constant robust gains k2s, k3s, k4s (Remark 1 leaves the choice free)."""
+
+
+class _Point(NamedTuple):
+    x: Array          # (4,) measured x_L, v, P_L, x_v
+    xi: Array         # () integral of e1
+    theta_hat: Array  # (3,) unprojected estimates
+    r: Array          # (5,) x1d and its first four derivatives
+
+
+class _Law(NamedTuple):
+    p: PlantParams    # the controller's nominal model
+    g: ARCGains
+    b: Bounds
+    cfg: ARCConfig
+
+
+class _Partials(NamedTuple):
+    d_x2: Array     # d alpha / d x2
+    d_x3: Array     # d alpha / d x3
+    d_theta: Array  # (3,) d alpha / d theta_hat (through the projection)
+    dot_c: Array    # calculable time derivative (23)/(38)
+
+
+def _theta_pi(th: Array, law: _Law) -> Array:
+    return smooth_projection(th, law.b.theta_min, law.b.theta_max, law.b.eps_theta)
+
+
+def _model_friction(x2: Array, law: _Law) -> Array:
+    return friction(x2, law.p, "tanh")
+
+
+def _flow_terms(P: _Point, law: _Law) -> tuple[Array, Array]:
+    """(A x3 - b x2 - F_fc, -A x2 - Ctm x3): the regressors of x2' and x3' in (7)."""
+    x2, x3 = P.x[1], P.x[2]
+    p = law.p
+    return p.A * x3 - p.b * x2 - _model_friction(x2, law), -p.A * x2 - p.Ctm * x3
+
+
+def _load_flow(P: _Point, law: _Law) -> Array:
+    return load_flow(P.x[2], P.x[3], law.p, _MIN_DROP_FRACTION * law.p.Ps)
+
+
+def _calculable_flow(P: _Point, law: _Law) -> _Point:
+    """The calculable part of dP/dt (9): a tangent vector at P."""
+    thp = _theta_pi(P.theta_hat, law)
+    f2, f3 = _flow_terms(P, law)
+    x2_dot = thp[0] * f2 + thp[1]
+    x3_dot = thp[2] * (f3 + _load_flow(P, law))
+    zero = jnp.zeros_like(P.x[0])
+    x_dot = jnp.stack([P.x[1], x2_dot, x3_dot, zero])
+    r_dot = jnp.concatenate([P.r[1:], jnp.zeros_like(P.r[:1])])
+    return _Point(x_dot, P.x[0] - P.r[0], jnp.zeros_like(P.theta_hat), r_dot)
+
+
+def _partials(fn, P: _Point, law: _Law):
+    """Value, aux and all partials that the next step needs, by one batched jvp.
+
+    ``fn(P, law) -> (value, aux)``.  The six tangents are e_x2, e_x3,
+    e_theta1..3 and the calculable flow at P.
+    """
+    flow = _calculable_flow(P, law)
+    eye4, eye3 = jnp.eye(4, dtype=P.x.dtype), jnp.eye(3, dtype=P.x.dtype)
+    z4, z3 = jnp.zeros((3, 4), P.x.dtype), jnp.zeros((2, 3), P.x.dtype)
+    tangents = _Point(
+        x=jnp.concatenate([eye4[1:3], z4, flow.x[None]]),
+        xi=jnp.concatenate([jnp.zeros(5, P.x.dtype), flow.xi[None]]),
+        theta_hat=jnp.concatenate([z3, eye3, flow.theta_hat[None]]),
+        r=jnp.concatenate([jnp.zeros((5, 5), P.x.dtype), flow.r[None]]),
+    )
+
+    def directional(t):
+        return jax.jvp(lambda q: fn(q, law), (P,), (t,), has_aux=True)
+
+    value, deriv, aux = jax.vmap(directional, out_axes=(None, 0, None))(tangents)
+    return value, _Partials(deriv[0], deriv[1], deriv[2:5], deriv[5]), aux
+
+
+def _robust_gain(theory_h: Array, k_s: Array, law: _Law) -> Array:
+    """h_i of the configured robust form: theory (15)/(31)/(45), practical 4 k_is, or none."""
+    return law.cfg.theory_robust * theory_h + law.cfg.practical_robust * 4.0 * k_s
+
+
+def _gamma(law: _Law) -> Array:
+    return law.cfg.adaptation * jnp.asarray(law.g.gamma)
+
+
+class _Step1(NamedTuple):
+    z2: Array
+    alpha2a: Array
+    alpha2s: Array
+    h2: Array
+
+
+def _step1(P: _Point, law: _Law):
+    """alpha2 = alpha2a + alpha2s, eq. (10)-(16).  Returns (alpha2, _Step1)."""
+    p, g, b = law.p, law.g, law.b
+    x1, x2 = P.x[0], P.x[1]
+    thp = _theta_pi(P.theta_hat, law)
+    e1, e1_dot = x1 - P.r[0], x2 - P.r[1]
+    z2 = x2 - (P.r[1] - g.kp * e1 - g.kI * P.xi)
+    x2eq_dot = P.r[2] - g.kp * e1_dot - g.kI * e1
+    F = _model_friction(x2, law)
+    alpha2a = (p.b * x2 + F + (x2eq_dot - thp[1] - g.k2 * z2) / thp[0]) / p.A
+    thM = b.theta_M
+    eps = g.eps2 / 3.0
+    h2 = (thM[0] ** 2 * (p.A * alpha2a - p.b * x2 - F) ** 2 + thM[1] ** 2 + b.delta_d ** 2) / eps
+    h2 = _robust_gain(h2, g.k2s, law)
+    alpha2s = -h2 * z2 / (4.0 * b.theta_min[0] * p.A)
+    return alpha2a + alpha2s, _Step1(z2, alpha2a, alpha2s, h2)
+
+
+class _Step2(NamedTuple):
+    s1: _Step1
+    D2: _Partials
+    alpha2: Array
+    z3: Array
+    alpha3a: Array
+    alpha3s: Array
+    h3: Array
+    tau3: Array  # (3,) tau3a, tau3b, tau3c
+
+
+def _step2(P: _Point, law: _Law):
+    """alpha3 = alpha3a + alpha3s for the load flow Q_L, eq. (22)-(35).  Returns (alpha3, _Step2)."""
+    p, g, b = law.p, law.g, law.b
+    alpha2, D2, s1 = _partials(_step1, P, law)
+    thp = _theta_pi(P.theta_hat, law)
+    gam = _gamma(law)
+    x3 = P.x[2]
+    f2, f3 = _flow_terms(P, law)
+    z2 = s1.z2
+    z3 = x3 - alpha2
+    r23 = g.w2 / g.w3
+    alpha3e = r23 * p.A * z2 * thp[0] + thp[2] * f3 - D2.dot_c
+    phi3a = r23 * p.A * z2 - D2.d_x2 * f2
+    tau2a = -g.w2 * z2 * (f2 - p.A * z3)  # (21): A alpha2 - b x2 - F_fc = f2 - A z3
+    tau2b = -g.w2 * z2
+    tau3a = tau2a - g.w3 * z3 * phi3a      # (32)
+    tau3b = tau2b + g.w3 * z3 * D2.d_x2
+    alpha3a = (-g.k3 * z3 - alpha3e - D2.d_theta[0] * gam[0] * tau3a - D2.d_theta[1] * gam[1] * tau3b) / thp[2]
+    thM = b.theta_M
+    eps = g.eps3 / 4.0
+    h3 = (thM[0] ** 2 * phi3a ** 2 + thM[1] ** 2 * D2.d_x2 ** 2 + thM[2] ** 2 * (f3 + alpha3a) ** 2
+          + D2.d_x2 ** 2 * b.delta_d ** 2) / eps
+    h3 = _robust_gain(h3, g.k3s, law)
+    alpha3s = -h3 * z3 / (4.0 * b.theta_min[2])
+    alpha3 = alpha3a + alpha3s
+    tau3c = -g.w3 * z3 * (f3 + alpha3)
+    tau3 = jnp.stack([tau3a, tau3b, tau3c])
+    return alpha3, _Step2(s1, D2, alpha2, z3, alpha3a, alpha3s, h3, tau3)
+
+
+def _step3(P: _Point, law: _Law):
+    """Control u = u_a + u_s and adaptation law, eq. (36)-(47)."""
+    p, g, b = law.p, law.g, law.b
+    alpha3, D3, s2 = _partials(_step2, P, law)
+    D2, z2, z3 = s2.D2, s2.s1.z2, s2.z3
+    thp = _theta_pi(P.theta_hat, law)
+    gam = _gamma(law)
+    x3, x4 = P.x[2], P.x[3]
+    f2, f3 = _flow_terms(P, law)
+    min_drop = _MIN_DROP_FRACTION * p.Ps
+    QL = _load_flow(P, law)
+    g3 = load_flow_gain(x3, x4, p, min_drop)
+    dQL_dx3 = jax.grad(load_flow)(x3, x4, p, min_drop)  # = x4 dg3/dx3, the "dg3/dx3" of (36), (41)
+    x3_hat_dot = thp[2] * (f3 + QL)
+    z4 = QL - alpha3
+    r34 = g.w3 / g.w4
+    alpha4e = thp[2] * r34 * z3 - g3 * x4 / p.tau + dQL_dx3 * x3_hat_dot - D3.dot_c
+    phi4a = -D3.d_x2 * f2
+    phi4c = r34 * z3 + (dQL_dx3 - D3.d_x3) * (f3 + QL)
+    tau4 = s2.tau3 - g.w4 * z4 * jnp.stack([phi4a, -D3.d_x2, phi4c])
+    u_a = p.tau / (p.K * g3) * (
+        -g.k4 * z4 - alpha4e - jnp.dot(D3.d_theta, gam * tau4)
+        + D2.d_theta[0] * gam[0] * g.w3 * z3 * phi4a
+        - D2.d_theta[1] * gam[1] * g.w3 * z3 * D3.d_x2)
+    thM = b.theta_M
+    eps = g.eps4 / 4.0
+    h4 = (thM[0] ** 2 * phi4a ** 2 + thM[1] ** 2 * D3.d_x2 ** 2 + thM[2] ** 2 * phi4c ** 2
+          + D3.d_x2 ** 2 * b.delta_d ** 2) / eps
+    h4 = _robust_gain(h4, g.k4s, law)
+    u_s = -p.tau * h4 * z4 / (4.0 * p.K * g3)
+    theta_hat_dot = -gam * tau4
+    V4 = 0.5 * (g.w2 * z2 ** 2 + g.w3 * z3 ** 2 + g.w4 * z4 ** 2)
+    diag = {
+        "z2": z2, "z3": z3, "z4": z4, "V4": V4,
+        "alpha2": s2.alpha2, "alpha3": alpha3, "u_a": u_a, "u_s": u_s,
+        "h2": s2.s1.h2, "h3": s2.h3, "h4": h4, "Q_L": QL, "e1": P.x[0] - P.r[0], "tau4": tau4,
+    }
+    return u_a + u_s, theta_hat_dot, diag
+
+
+def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantParams,
+                g: ARCGains, b: Bounds, config: ARCConfig = ARC):
+    """Evaluate the ARC law at one measured state.
+
+    Args:
+      x: (4,) measured (x_L [m], v [m/s], P_L [Pa], x_v [m]).
+      xi: integral of e1 = x_L - x1d [m s].
+      theta_hat: (3,) unprojected estimates of (1/m, d_n, 4 beta_e/Vt).
+      r: (5,) x1d and its first four derivatives [m, m/s, ..., m/s^4].
+      p_model: the controller's nominal plant (m, beta_e and Vt are unused:
+        theta_hat replaces them; friction is modelled as Fc tanh(v/v_s)).
+      g: gains.  b: uncertainty bounds.
+      config: which terms are active (default: the paper's ARC with the
+        theory-conformant robust terms).
+    Returns:
+      u [A], theta_hat_dot (3,), diag: dict with z2, z3, z4, V4, alpha2,
+      alpha3, u_a, u_s, h2, h3, h4, Q_L, e1, tau4 (3,).
+    """
+    dtype = jnp.result_type(float)
+    P = _Point(jnp.asarray(x, dtype), jnp.asarray(xi, dtype), jnp.asarray(theta_hat, dtype), jnp.asarray(r, dtype))
+    return _step3(P, _Law(p_model, g, b, config))
+
+
+def lyapunov_V4(x, xi, theta_hat, r, p_model, g, b, config: ARCConfig = ARC) -> Array:
+    """V4 = (w2 z2^2 + w3 z3^2 + w4 z4^2)/2 (39) at one state, as a differentiable function."""
+    dtype = jnp.result_type(float)
+    P = _Point(jnp.asarray(x, dtype), jnp.asarray(xi, dtype), jnp.asarray(theta_hat, dtype), jnp.asarray(r, dtype))
+    law = _Law(p_model, g, b, config)
+    alpha3, s2 = _step2(P, law)
+    z4 = _load_flow(P, law) - alpha3
+    return 0.5 * (g.w2 * s2.s1.z2 ** 2 + g.w3 * s2.z3 ** 2 + g.w4 * z4 ** 2)

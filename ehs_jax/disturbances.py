@@ -1,0 +1,38 @@
+"""Disturbance accelerations d(t, x) [m/s^2] as pytrees.
+
+The simulator accepts any callable ``d(t, x) -> scalar``; these pytree forms
+keep their numbers traceable, so a batch of random disturbances is one
+``vmap``.  In the paper's terms the true parameter theta2 is the nominal part
+d_n and d~ = d - d_n must satisfy |d~| <= delta_d (Assumption 1).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = ["ConstantDisturbance", "SinusoidalDisturbance"]
+
+Array = Any
+
+
+class ConstantDisturbance(NamedTuple):
+    """d = value [m/s^2]."""
+
+    value: Array = 0.0
+
+    def __call__(self, t: Array, x: Array) -> Array:
+        return self.value + 0.0 * t
+
+
+class SinusoidalDisturbance(NamedTuple):
+    """d = offset + amplitude sin(omega t + phase); offset is d_n, |d~| <= |amplitude|."""
+
+    offset: Array = 0.0
+    amplitude: Array = 0.0
+    omega: Array = 7.0
+    phase: Array = 0.0
+
+    def __call__(self, t: Array, x: Array) -> Array:
+        return self.offset + self.amplitude * jnp.sin(self.omega * t + self.phase)

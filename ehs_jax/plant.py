@@ -1,0 +1,91 @@
+"""Electro-hydraulic plant, eq. (1)-(6) of the paper.
+
+State of the reduced-valve plant (6): x = (x_L [m], v [m/s], P_L [Pa], x_v [m]).
+State of the full-valve plant: x = (x_L, v, P_L, x_v, x_v' [m/s], x_v'' [m/s^2]),
+with the paper's third-order servovalve (4) as unmodeled dynamics.
+
+The load flow (3) is evaluated with the pressure drop clipped at zero, so that
+|P_L| >= P_s gives zero flow instead of a NaN; the simulator reports that event
+in its per-case status (:data:`ehs_jax.Status.PRESSURE_LIMIT`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import jax.numpy as jnp
+
+from .params import PlantParams
+
+__all__ = ["friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full", "FrictionModel"]
+
+Array = Any
+FrictionModel = Literal["coulomb", "tanh"]
+
+
+def friction(v: Array, p: PlantParams, model: FrictionModel = "coulomb") -> Array:
+    """Coulomb friction force [N]: Fc sgn(v) ("coulomb") or Fc tanh(v/v_s) ("tanh", Remark 4)."""
+    if model == "coulomb":
+        return p.Fc * jnp.sign(v)
+    if model == "tanh":
+        return p.Fc * jnp.tanh(v / p.v_s)
+    raise ValueError(f"friction model must be 'coulomb' or 'tanh', got {model!r}")
+
+
+def load_flow_gain(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
+    """g3(x3, x4) = kq sqrt(Ps - sgn(x_v) P_L) [m^2/s], the static valve gain of (7).
+
+    The pressure drop is clipped at ``min_drop`` [Pa] (0 for the plant:
+    no flow is forced across a port whose pressure exceeds supply, and the
+    simulator flags it; a small positive floor for the controller, which
+    divides by g3).
+    """
+    drop = p.Ps - jnp.sign(x_v) * P_L
+    return p.kq * jnp.sqrt(jnp.maximum(drop, min_drop))
+
+
+def load_flow(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
+    """Q_L = g3(P_L, x_v) x_v [m^3/s], eq. (3)."""
+    return load_flow_gain(P_L, x_v, p, min_drop) * x_v
+
+
+def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> tuple[Array, Array, Array]:
+    x_L, v, P_L, x_v = x[0], x[1], x[2], x[3]
+    dx_L = v
+    dv = (p.A * P_L - p.b * v - friction(v, p, friction_model)) / p.m + d
+    dP_L = p.theta3 * (-p.A * v - p.Ctm * P_L + load_flow(P_L, x_v, p))
+    return dx_L, dv, dP_L
+
+
+def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
+              friction_model: FrictionModel = "coulomb") -> Array:
+    """Time derivative of the reduced-valve plant (6).
+
+    Args:
+      x: (4,) state (x_L, v, P_L, x_v).
+      u: valve current [A], scalar.
+      p: true plant parameters.
+      d: disturbance acceleration [m/s^2] added to dv (the paper's d(t, x1, x2)).
+      friction_model: "coulomb" (true plant, default) or "tanh" (smooth).
+    Returns:
+      (4,) dx/dt.
+    """
+    dx_L, dv, dP_L = _mechanics(x, p, d, friction_model)
+    dx_v = (-x[3] + p.K * u) / p.tau
+    return jnp.stack([dx_L, dv, dP_L, dx_v])
+
+
+def plant_rhs_full(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
+                   friction_model: FrictionModel = "coulomb") -> Array:
+    """Time derivative of the plant with the full third-order servovalve (4).
+
+    Args:
+      x: (6,) state (x_L, v, P_L, x_v, x_v', x_v'').
+      u, p, d, friction_model: as :func:`plant_rhs`.
+    Returns:
+      (6,) dx/dt.
+    """
+    dx_L, dv, dP_L = _mechanics(x, p, d, friction_model)
+    x_v, x_v1, x_v2 = x[3], x[4], x[5]
+    x_v3 = p.valve_b0 * u - p.valve_a2 * x_v2 - p.valve_a1 * x_v1 - p.valve_a0 * x_v
+    return jnp.stack([dx_L, dv, dP_L, x_v1, x_v2, x_v3])

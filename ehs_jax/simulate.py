@@ -1,0 +1,460 @@
+"""Closed-loop simulation: plant + controller + trajectory filter, RK4 through ``lax.scan``.
+
+:func:`simulate` is pure: it runs under ``jit``, ``vmap`` (over any numeric
+field of its inputs) and ``grad``.  Static configuration (horizon, step,
+valve order, controller family, sampling, saving) is kept apart from traced
+numbers, and the compiled program is cached per static configuration, so a
+second call with new numbers does not recompile.
+
+Failures inside a run never raise: each case carries a :class:`Status`
+bit-field.  Bad configuration raises ``ValueError`` before anything runs.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from . import _tree
+from ._validation import concrete
+from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control
+from .integrators import rk4_stability, rk4_step
+from .params import ARCGains, Bounds, PIDGains, PlantParams
+from .pid import pid_control
+from .plant import plant_rhs, plant_rhs_full
+from .precision import warn_if_not_x64
+from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
+
+__all__ = ["Status", "Solution", "LoopState", "simulate", "CONTROLLERS", "resolve_controller"]
+
+Array = Any
+
+CONTROLLERS: dict[str, ARCConfig | str] = {
+    "arc": ARC, "drc": DRC, "ac": AC, "nominal": NOMINAL, "arc-practical": ARC_PRACTICAL, "pid": "pid",
+}
+"""Named controllers: the ARC family as configurations of one law, plus the PID baseline."""
+
+
+class Status(enum.IntFlag):
+    """Per-case outcome bits of a simulation (``Solution.status``)."""
+
+    OK = 0
+    DIVERGED = 1
+    """A state became non-finite or |x_L - x_Ld| exceeded ``divergence_threshold``;
+    the trajectory holds its last good state from then on."""
+    PRESSURE_LIMIT = 2
+    """|P_L| reached P_s at some step (the valve flow model (3) breaks down there)."""
+
+
+class LoopState(NamedTuple):
+    """Integrated closed-loop state."""
+
+    x: Array          # (nx,) plant state, nx = 4 (reduced valve) or 6 (full valve)
+    xi: Array         # () integral of the tracking error seen by the controller [m s]
+    theta_hat: Array  # (3,) parameter estimates
+    ed: Array         # (4,) planning error x1d - x_Ld and derivatives (trajectory filter)
+
+
+class Solution(NamedTuple):
+    """Result of :func:`simulate`; arrays over the n saved times (leading axis).
+
+    t (n,) [s]; x (n, nx) true plant state; u (n,) applied current [A];
+    e (n,) = x_L - x_Ld [m]; e1 (n,) = x_L - x1d [m] (x1d: filter output);
+    x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
+    state; V4_bound (n,) Theorem 1 A bound; theta_hat (n, 3); z (n, 3) =
+    (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
+    int32 :class:`Status` bits.  V4, V4_bound, z, u_a, u_s are NaN for PID.
+    Control-side values (u, V4, z) at time t are those computed from the
+    state at t.
+    """
+
+    t: Array
+    x: Array
+    u: Array
+    e: Array
+    e1: Array
+    x_ref: Array
+    V4: Array
+    V4_bound: Array
+    theta_hat: Array
+    z: Array
+    u_a: Array
+    u_s: Array
+    status: Array
+
+    @property
+    def ok(self) -> Array:
+        """True where the run neither diverged nor hit the pressure limit."""
+        return self.status == Status.OK
+
+
+class _Record(NamedTuple):
+    x: Array
+    u: Array
+    e: Array
+    e1: Array
+    x_ref: Array
+    V4: Array
+    theta_hat: Array
+    z: Array
+    u_a: Array
+    u_s: Array
+
+
+@dataclass(frozen=True)
+class _Static:
+    law: str              # "arc" | "pid"
+    valve: str            # "reduced" | "full"
+    plant_friction: str   # "coulomb" | "tanh"
+    dt: float             # plant integration step [s]
+    n_control: int        # number of control updates (continuous: = plant steps)
+    n_sub: int            # plant steps per control update; 0 = continuous-time control
+    save_every: int       # control updates per saved point
+    saturate: bool
+    noisy: bool
+    ref: _tree.Static
+    dist: _tree.Static | None
+
+
+class _Dyn(NamedTuple):
+    plant: PlantParams
+    model: PlantParams
+    gains: ARCGains | PIDGains
+    bounds: Bounds | None
+    config: ARCConfig | None
+    ref: list
+    dist: list | None
+    theta_hat0: Array
+    x0: Array
+    u_max: Array | None
+    noise_std: Array | None
+    noise_key: Array | None
+    e_max: Array
+
+
+class _Loop(NamedTuple):
+    """The closed loop's pieces, bound to one configuration."""
+
+    st: _Static
+    dyn: _Dyn
+    ref: Callable
+    dist: Callable | None
+
+    @property
+    def sampled(self) -> bool:
+        return self.st.n_sub > 0
+
+    @property
+    def control_dt(self) -> float:
+        return self.st.dt * max(self.st.n_sub, 1)
+
+    def r(self, t, ed):
+        ref_t = self.ref(t)
+        if self.st.law == "pid":
+            return ref_t
+        return reference_with_filter(ref_t, ed, self.dyn.gains.filter_pole)
+
+    def ed_dot(self, ed):
+        if self.st.law == "pid":
+            return jnp.zeros_like(ed)
+        return filter_derivative(ed, self.dyn.gains.filter_pole)
+
+    def noise(self, k):
+        if not self.st.noisy:
+            return 0.0
+        key = jax.random.fold_in(self.dyn.noise_key, k)
+        return self.dyn.noise_std * jax.random.normal(key, (4,), dtype=self.dyn.x0.dtype)
+
+    def control(self, meas, xi, theta_hat, r):
+        """(u applied, theta_hat_dot, (V4, z, u_a, u_s))."""
+        d = self.dyn
+        if self.st.law == "pid":
+            u = pid_control(meas, xi, r, d.gains)
+            nan = jnp.full_like(u, jnp.nan)
+            out = (jnp.zeros_like(theta_hat), (nan, jnp.stack([nan, nan, nan]), nan, nan))
+        else:
+            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config)
+            out = (thd, (diag["V4"], jnp.stack([diag["z2"], diag["z3"], diag["z4"]]), diag["u_a"], diag["u_s"]))
+        if self.st.saturate:
+            u = jnp.clip(u, -d.u_max, d.u_max)
+        return (u,) + out
+
+    def plant_rhs(self, t, x, u):
+        d = 0.0 if self.dist is None else self.dist(t, x)
+        rhs = plant_rhs_full if self.st.valve == "full" else plant_rhs
+        return rhs(x, u, self.dyn.plant, d, self.st.plant_friction)
+
+    def rhs(self, t, s: LoopState, noise=0.0):
+        """Continuous-time closed loop: (dS/dt, record at (t, s))."""
+        r = self.r(t, s.ed)
+        meas = s.x[:4] + noise
+        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
+        ds = LoopState(self.plant_rhs(t, s.x, u), meas[0] - r[0], thd, self.ed_dot(s.ed))
+        return ds, self.record(t, s, r, u, law)
+
+    def record(self, t, s, r, u, law):
+        x_ref = self.ref(t)[0]
+        V4, z, u_a, u_s = law
+        return _Record(s.x, u, s.x[0] - x_ref, s.x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
+
+    def step(self, s: LoopState, k):
+        """One control update k -> k+1: (next state, record at step start)."""
+        t = jnp.asarray(k, self.dyn.x0.dtype) * self.control_dt
+        if not self.sampled:
+            return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True)
+        r = self.r(t, s.ed)
+        meas = s.x[:4] + self.noise(k)
+        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
+
+        def substep(x, j):
+            tj = t + jnp.asarray(j, t.dtype) * self.st.dt
+            return rk4_step(lambda tt, xx: self.plant_rhs(tt, xx, u), tj, x, self.st.dt), None
+
+        x_next, _ = jax.lax.scan(substep, s.x, jnp.arange(self.st.n_sub))
+        Ts = self.control_dt
+        ed_next = self.filter_transition() @ s.ed
+        s_next = LoopState(x_next, s.xi + Ts * (meas[0] - r[0]), s.theta_hat + Ts * thd, ed_next)
+        return s_next, self.record(t, s, r, u, law)
+
+    def filter_transition(self):
+        if self.st.law == "pid":
+            return jnp.eye(4, dtype=self.dyn.x0.dtype)
+        return jax.scipy.linalg.expm(filter_matrix(self.dyn.gains.filter_pole) * self.control_dt)
+
+
+
+def _bind(st: _Static, dyn: _Dyn, ed0) -> tuple[_Loop, LoopState]:
+    ref = _tree.combine(dyn.ref, st.ref)
+    dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
+    loop = _Loop(st, dyn, ref, dist)
+    x0 = dyn.x0
+    s0 = LoopState(x0, jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
+    return loop, s0
+
+
+def _initial_ed(st: _Static, dyn: _Dyn, init_trajectory: bool):
+    x0 = dyn.x0
+    if st.law == "pid" or not init_trajectory:
+        return jnp.zeros(4, x0.dtype)
+    ref = _tree.combine(dyn.ref, st.ref)
+    return initial_planning_error(x0[:4], dyn.theta_hat0, ref(jnp.zeros((), x0.dtype)), dyn.model, dyn.bounds)
+
+
+def _finite(tree) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
+
+
+def _run(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
+    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init_trajectory))
+    n_steps, S = st.n_control, st.save_every
+    n_save = n_steps // S
+
+    def guarded(carry, k):
+        s, status = carry
+        s_new, rec = loop.step(s, k)
+        diverged = ~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max)
+        advance = (k < n_steps) & ((status & Status.DIVERGED) == 0) & ~diverged
+        s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
+        hit_pressure = jnp.abs(s_next.x[2]) >= dyn.plant.Ps
+        flags = (jnp.where((k < n_steps) & diverged, int(Status.DIVERGED), 0)
+                 | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0))
+        return (s_next, status | flags.astype(jnp.int32)), rec
+
+    rec_shape = jax.eval_shape(lambda s: loop.step(s, 0)[1], s0)
+    rec_zero = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), rec_shape)
+
+    def chunk(carry, kc):
+        def inner(c, j):
+            state, kept = c
+            state, rec = guarded(state, kc * S + j)
+            kept = jax.tree_util.tree_map(lambda new, old: jnp.where(j == 0, new, old), rec, kept)
+            return (state, kept), None
+
+        (carry, rec), _ = jax.lax.scan(inner, (carry, rec_zero), jnp.arange(S))
+        return carry, rec
+
+    status0 = jnp.zeros((), jnp.int32)
+    (_, status), recs = jax.lax.scan(chunk, (s0, status0), jnp.arange(n_save + 1))
+    t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (S * loop.control_dt)
+    if st.law == "pid":
+        bound = jnp.full_like(t, jnp.nan)
+    else:
+        bound = dyn.gains.theorem_bound(t)
+    return Solution(t, recs.x, recs.u, recs.e, recs.e1, recs.x_ref, recs.V4, bound, recs.theta_hat,
+                    recs.z, recs.u_a, recs.u_s, status)
+
+
+_run_jit = jax.jit(_run, static_argnums=(0, 1))
+
+
+def resolve_controller(controller) -> ARCConfig | str:
+    """Map a controller name or an :class:`ARCConfig` to the simulator's law."""
+    if isinstance(controller, ARCConfig):
+        return controller
+    if isinstance(controller, str) and controller.lower() in CONTROLLERS:
+        return CONTROLLERS[controller.lower()]
+    raise ValueError(f"controller must be an ARCConfig or one of {sorted(CONTROLLERS)}, got {controller!r}")
+
+
+def _steps(name: str, total: float, dt: float) -> int:
+    n = int(round(total / dt))
+    if n < 1 or abs(n * dt - total) > 1e-9 * max(total, dt):
+        raise ValueError(f"{name} = {total!r} must be a positive integer multiple of dt = {dt!r}")
+    return n
+
+
+def _concrete_float(name: str, value) -> float:
+    arr = concrete(value)
+    if arr is None or arr.ndim != 0:
+        raise ValueError(f"{name} must be a concrete scalar (it fixes the number of steps), got {value!r}")
+    if not (np.isfinite(arr) and arr > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return float(arr)
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
+
+
+def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
+             ref: Callable, *, t_final: float, dt: float, theta_hat0: Array,
+             disturbance: Callable | None = None, x0: Array | None = None,
+             controller: str | ARCConfig = "arc", valve: str = "reduced",
+             plant_friction: str = "coulomb", u_max: Array | None = None,
+             control_dt: float | None = None, noise_std: Array | None = None,
+             noise_key: Array | None = None, init_trajectory: bool = True,
+             save_every: int = 1, divergence_threshold: Array = 1.0,
+             check_dt: bool = True) -> Solution:
+    """Simulate the closed loop from t = 0 to t_final.
+
+    Args:
+      plant: the true plant.  model: the controller's nominal plant.
+      g: :class:`ARCGains` for the ARC family, :class:`PIDGains` for "pid".
+      b: uncertainty :class:`Bounds` (unused by PID; may be None there).
+      ref: reference, a callable pytree t -> (5,) (see :mod:`ehs_jax.references`).
+      t_final, dt: horizon and RK4 step [s]; concrete numbers, t_final/dt integer.
+      theta_hat0: (3,) initial estimates of (1/m, d_n, 4 beta_e/Vt).
+      disturbance: d(t, x) -> m/s^2 added to the load acceleration (x the true
+        plant state); a pytree (e.g. :class:`SinusoidalDisturbance`) stays
+        traceable, a plain function is static (reuse the object to avoid recompiles).
+      x0: initial plant state (4,) or, for the full valve, (6,); default rest at 0.
+      controller: "arc" (default), "drc", "ac", "nominal", "arc-practical",
+        "pid", or an :class:`ARCConfig`.
+      valve: "reduced" (first-order valve (5), the design model) or "full"
+        (third-order valve (4) as unmodeled dynamics).
+      plant_friction: "coulomb" (Fc sgn v, default) or "tanh" (smooth).
+      u_max: valve current limit [A]; None = no saturation.
+      control_dt: None for continuous-time control (the law is evaluated at
+        every RK4 stage); else the sampling period of a ZOH digital
+        controller, a multiple of dt: the plant takes control_dt/dt RK4
+        sub-steps per sample, xi and theta_hat are updated by forward Euler
+        and the trajectory filter by its exact transition matrix.
+      noise_std: (4,) std of additive measurement noise on (x_L, v, P_L, x_v),
+        drawn once per control update (per step when continuous); needs noise_key.
+      init_trajectory: trajectory initialization (53), so that V4(0) = 0;
+        False starts the filter at x_Ld (no effect on PID, which tracks x_Ld).
+      save_every: save one point every this many control updates.
+      divergence_threshold: |x_L - x_Ld| [m] beyond which a run is flagged DIVERGED.
+      check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
+        a stable linear mode of the closed loop at t = 0.
+    Returns:
+      :class:`Solution`; arrays have n = n_updates / save_every + 1 points.
+    """
+    warn_if_not_x64()
+    law = resolve_controller(controller)
+    is_pid = law == "pid"
+    if is_pid and not isinstance(g, PIDGains):
+        raise ValueError("controller 'pid' needs PIDGains as g")
+    if not is_pid:
+        if not isinstance(g, ARCGains):
+            raise ValueError(f"controller {controller!r} needs ARCGains as g, got {type(g).__name__}")
+        if not isinstance(b, Bounds):
+            raise ValueError("the ARC family needs Bounds as b")
+    if not isinstance(plant, PlantParams) or not isinstance(model, PlantParams):
+        raise ValueError("plant and model must be PlantParams")
+    if valve not in ("reduced", "full"):
+        raise ValueError(f"valve must be 'reduced' or 'full', got {valve!r}")
+    if plant_friction not in ("coulomb", "tanh"):
+        raise ValueError(f"plant_friction must be 'coulomb' or 'tanh', got {plant_friction!r}")
+    if not callable(ref):
+        raise ValueError("ref must be callable t -> (5,)")
+    dt = _concrete_float("dt", dt)
+    t_final = _concrete_float("t_final", t_final)
+    if control_dt is None:
+        n_sub, n_control = 0, _steps("t_final", t_final, dt)
+    else:
+        control_dt = _concrete_float("control_dt", control_dt)
+        n_sub = _steps("control_dt", control_dt, dt)
+        n_control = _steps("t_final", t_final, control_dt)
+    if not isinstance(save_every, int) or save_every < 1 or n_control % save_every:
+        raise ValueError(f"save_every must be a positive int dividing the {n_control} control updates, got {save_every!r}")
+
+    dtype = jnp.result_type(float)
+    nx = 6 if valve == "full" else 4
+    theta_hat0 = jnp.asarray(theta_hat0, dtype)
+    if theta_hat0.shape != (3,):
+        raise ValueError(f"theta_hat0 must have shape (3,), got {theta_hat0.shape}")
+    if x0 is None:
+        x0 = jnp.zeros(nx, dtype)
+    x0 = jnp.asarray(x0, dtype)
+    if x0.shape == (4,) and nx == 6:
+        x0 = jnp.concatenate([x0, jnp.zeros(2, dtype)])
+    if x0.shape != (nx,):
+        raise ValueError(f"x0 must have shape (4,) or ({nx},) for the {valve} valve, got {x0.shape}")
+    noisy = noise_std is not None
+    if noisy:
+        noise_std = jnp.broadcast_to(jnp.asarray(noise_std, dtype), (4,))
+        if noise_key is None:
+            raise ValueError("noise_std needs a noise_key (jax.random.key)")
+    ref_dyn, ref_static = _tree.partition(ref)
+    dist_dyn, dist_static = (None, None) if disturbance is None else _tree.partition(disturbance)
+    if disturbance is not None and not callable(disturbance):
+        raise ValueError("disturbance must be callable d(t, x) -> m/s^2")
+
+    st = _Static("pid" if is_pid else "arc", valve, plant_friction, dt, n_control, n_sub, save_every,
+                 u_max is not None, noisy, ref_static, dist_static)
+    dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
+               theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
+               noise_std if noisy else None, noise_key if noisy else None,
+               jnp.asarray(divergence_threshold, dtype))
+    if check_dt and not _is_traced(dyn):
+        _check_rk4_stability(st, bool(init_trajectory), dyn)
+    return _run_jit(st, bool(init_trajectory), dyn)
+
+
+def _linear_modes_impl(st: _Static, init_trajectory: bool, dyn: _Dyn):
+    """Eigen-inputs: the Jacobian at t = 0 of what RK4 integrates with step dt."""
+    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init_trajectory))
+    if loop.sampled:
+        r = loop.r(0.0, s0.ed)
+        u = loop.control(s0.x[:4], s0.xi, s0.theta_hat, r)[0]
+        return jax.jacfwd(lambda x: loop.plant_rhs(0.0, x, u))(s0.x)
+    flat, unravel = ravel_pytree(s0)
+    return jax.jacfwd(lambda f: ravel_pytree(loop.rhs(0.0, unravel(f))[0])[0])(flat)
+
+
+_linear_modes_jit = jax.jit(_linear_modes_impl, static_argnums=(0, 1))
+
+
+def _check_rk4_stability(st: _Static, init_trajectory: bool, dyn: _Dyn) -> None:
+    jac = np.asarray(_linear_modes_jit(st, init_trajectory, dyn))
+    if not np.all(np.isfinite(jac)):
+        return  # an ill-posed start is reported per case by the run itself
+    lam = np.linalg.eigvals(jac)
+    stable = lam.real < 0
+    growth = np.abs(rk4_stability(lam * st.dt))
+    bad = stable & (growth > 1.0 + 1e-9)
+    if np.any(bad):
+        fastest = lam[bad][np.argmax(np.abs(lam[bad]))]
+        limit = 2.78 / np.abs(fastest)
+        raise ValueError(
+            f"dt = {st.dt:g} s is too large for RK4: the closed loop has a stable mode at "
+            f"lambda = {fastest:.4g} 1/s at t = 0 that RK4 amplifies (|R(lambda dt)| = "
+            f"{growth[bad].max():.3g} > 1). Use dt below about {limit:.3g} s.")

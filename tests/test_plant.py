@@ -1,0 +1,114 @@
+"""Plant equations against independent references: SciPy Radau, closed forms, the paper's poles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import ehs_jax as ej
+
+SCALE4 = np.array([1e-2, 1e-1, 1e6, 1e-4])  # typical magnitudes of (x_L, v, P_L, x_v)
+
+
+def _u(t):
+    return 0.004 + 0.003 * jnp.sin(9.0 * t)  # keeps x_v > 0: no kink of sgn(x_v) in the run
+
+
+@pytest.fixture(scope="module")
+def open_loop():
+    p = ej.PlantParams()
+
+    def f(t, x):
+        return ej.plant_rhs(x, _u(t), p, 0.3 * jnp.cos(5.0 * t), friction_model="tanh")
+
+    def rk4(x0, t_final, n):
+        dt = t_final / n
+
+        def body(x, k):
+            return ej.rk4_step(f, k.astype(x.dtype) * dt, x, dt), None
+
+        return jax.lax.scan(body, x0, jnp.arange(n))[0]
+
+    return p, jax.jit(f), jax.jit(rk4, static_argnums=(1, 2))
+
+
+def test_reduced_plant_matches_radau_and_rk4_is_fourth_order(open_loop):
+    p, f, rk4 = open_loop
+    x0 = jnp.array([0.0, 0.0, 0.0, 1e-4])
+    T = 0.2
+    ref = solve_ivp(lambda t, x: np.asarray(f(t, jnp.asarray(x))), (0.0, T), np.asarray(x0), method="Radau",
+                    rtol=1e-12, atol=1e-14 * SCALE4, jac=lambda t, x: np.asarray(jax.jacfwd(f, 1)(t, jnp.asarray(x))))
+    assert ref.success
+    x_ref = ref.y[:, -1]
+    errors = []
+    for n in (400, 800, 1600):
+        errors.append(np.max(np.abs(np.asarray(rk4(x0, T, n)) - x_ref) / SCALE4))
+    assert errors[-1] < 1e-8
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    np.testing.assert_allclose(orders, 4.0, atol=0.3)
+
+
+def test_plant_rhs_closed_form_terms():
+    p = ej.PlantParams()
+    x = jnp.array([0.01, 0.2, 1.5e6, 3e-5])
+    dx = ej.plant_rhs(x, 0.005, p, d=0.7)
+    QL = p.kq * 3e-5 * np.sqrt(p.Ps - 1.5e6)
+    np.testing.assert_allclose(dx, [0.2, (p.A * 1.5e6 - p.b * 0.2 - p.Fc) / p.m + 0.7,
+                                    4 * p.beta_e / p.Vt * (-p.A * 0.2 - p.Ctm * 1.5e6 + QL),
+                                    (-3e-5 + p.K * 0.005) / p.tau], rtol=1e-14)
+    # reversed valve opening: flow sees Ps + P_L
+    xr = x.at[3].set(-3e-5)
+    np.testing.assert_allclose(ej.load_flow(1.5e6, -3e-5, p), -p.kq * 3e-5 * np.sqrt(p.Ps + 1.5e6), rtol=1e-14)
+    assert float(ej.plant_rhs(xr, 0.0, p)[1]) == pytest.approx(float(dx[1]) - 0.7)
+
+
+def test_friction_models():
+    p = ej.PlantParams()
+    v = jnp.array([-1.0, -1e-3, 0.0, 1e-3, 1.0])
+    np.testing.assert_allclose(ej.friction(v, p, "coulomb"), [-10, -10, 0, 10, 10])
+    np.testing.assert_allclose(ej.friction(v, p, "tanh"), 10 * np.tanh(v / 0.01), rtol=1e-14)
+    gap = np.max(np.abs(ej.friction(v, p, "coulomb") - ej.friction(v, p, "tanh")))
+    assert gap <= p.Fc  # the Coulomb-vs-tanh gap is bounded by Fc (Fc/m in d~)
+    with pytest.raises(ValueError, match="friction"):
+        ej.friction(v, p, "viscous")
+
+
+def test_pressure_beyond_supply_gives_zero_flow_not_nan():
+    p = ej.PlantParams()
+    assert float(ej.load_flow(8e6, 1e-4, p)) == 0.0
+    assert np.all(np.isfinite(np.asarray(ej.plant_rhs(jnp.array([0.0, 0.0, 8e6, 1e-4]), 0.0, p))))
+
+
+def test_full_valve_matches_the_papers_transfer_function():
+    p = ej.PlantParams()
+    # valve block of the Jacobian: companion matrix of s^3 + 4092 s^2 + 2.62e7 s + 4.03e9
+    jac = jax.jacfwd(lambda x: ej.plant_rhs_full(x, 0.0, p))(jnp.zeros(6))
+    poles = np.sort_complex(np.linalg.eigvals(np.asarray(jac[3:, 3:])))
+    # the paper: complex pair at -1761.6 +- 4740.7j, real pole at -157.3
+    np.testing.assert_allclose(poles, np.sort_complex(np.roots([1.0, p.valve_a2, p.valve_a1, p.valve_a0])),
+                               rtol=1e-9)
+    # The paper quotes -157.3 and -1761.6 +- 4740.7j; its rounded coefficients
+    # give -157.5 and -1967.2 +- 4659.4j.  The real pole, which the reduced
+    # model (5) keeps, agrees to 0.2 %; the fast pair is neglected by design.
+    real = poles[np.abs(poles.imag) < 1e-6].real
+    assert real == pytest.approx(-157.3, rel=2e-3)
+    assert 1.0 / p.tau == pytest.approx(157.3, rel=2e-3)
+    assert np.min(np.abs(poles[np.abs(poles.imag) >= 1e-6])) > 10 * abs(real[0])
+    # DC gain 1.31e8 / 4.03e9 equals the reduced model's K to 0.4 %
+    assert p.valve_b0 / p.valve_a0 == pytest.approx(p.K, rel=4e-3)
+
+
+def test_full_valve_step_response_matches_closed_form():
+    p = ej.PlantParams()
+    f = jax.jit(lambda t, x: ej.plant_rhs_full(x, 0.01, p))
+    sol = solve_ivp(lambda t, xv: np.asarray(f(t, jnp.asarray(np.r_[0.0, 0.0, 0.0, xv])))[3:], (0, 0.05), np.zeros(3), method="Radau", rtol=1e-11, atol=1e-16, dense_output=True)
+    # partial fractions of b0 u / (s (s^3 + a2 s^2 + a1 s + a0))
+    den = np.array([1.0, p.valve_a2, p.valve_a1, p.valve_a0])
+    roots = np.roots(den)
+    t = np.linspace(0.0, 0.05, 11)
+    xv = p.valve_b0 * 0.01 / p.valve_a0 * np.ones_like(t)
+    for rt in roots:
+        residue = p.valve_b0 * 0.01 / (rt * np.polyval(np.polyder(den), rt))
+        xv = xv + (residue * np.exp(rt * t)).real
+    np.testing.assert_allclose(sol.sol(t)[0], xv, rtol=1e-7, atol=1e-13)
