@@ -24,11 +24,11 @@ from jax.flatten_util import ravel_pytree
 
 from . import _tree
 from ._validation import concrete
-from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control
+from .arc import _MIN_DROP_FRACTION, AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control
 from .integrators import rk4_stability, rk4_step
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .pid import pid_control
-from .plant import plant_rhs, plant_rhs_full
+from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
 from .precision import warn_if_not_x64
 from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
 
@@ -186,15 +186,37 @@ class _Loop(NamedTuple):
             u = jnp.clip(u, -d.u_max, d.u_max)
         return (u,) + out
 
-    def plant_rhs(self, t, x, u):
+    # With the reduced valve the loop integrates Q_L in place of x_v.  The ARC
+    # law's u jumps where x_v changes sign (g3 does), so x_v' is discontinuous
+    # there, but Q_L' = dQ_L/dx3 x3' + g3 x_v' is continuous: in these
+    # coordinates RK4 keeps its order across valve reversals.
+    def to_physical(self, xs):
+        """Integrated plant coordinates -> (x_L, v, P_L, x_v[, x_v', x_v''])."""
+        if self.st.valve == "full":
+            return xs
+        p = self.dyn.plant
+        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(Q_L) = sgn(x_v)
+        return xs.at[3].set(xs[3] / g3)
+
+    def from_physical(self, x):
+        if self.st.valve == "full":
+            return x
+        return x.at[3].set(load_flow(x[2], x[3], self.dyn.plant))
+
+    def plant_rhs(self, t, xs, u):
+        """d/dt of the integrated plant coordinates."""
+        x = self.to_physical(xs)
         d = 0.0 if self.dist is None else self.dist(t, x)
-        rhs = plant_rhs_full if self.st.valve == "full" else plant_rhs
-        return rhs(x, u, self.dyn.plant, d, self.st.plant_friction)
+        if self.st.valve == "full":
+            return plant_rhs_full(x, u, self.dyn.plant, d, self.st.plant_friction)
+        dx = plant_rhs(x, u, self.dyn.plant, d, self.st.plant_friction)
+        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, self.dyn.plant), (x[2], x[3]), (dx[2], dx[3]))
+        return dx.at[3].set(dQ)
 
     def rhs(self, t, s: LoopState, noise=0.0):
         """Continuous-time closed loop: (dS/dt, record at (t, s))."""
         r = self.r(t, s.ed)
-        meas = s.x[:4] + noise
+        meas = self.to_physical(s.x)[:4] + noise
         u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
         ds = LoopState(self.plant_rhs(t, s.x, u), meas[0] - r[0], thd, self.ed_dot(s.ed))
         return ds, self.record(t, s, r, u, law)
@@ -202,7 +224,8 @@ class _Loop(NamedTuple):
     def record(self, t, s, r, u, law):
         x_ref = self.ref(t)[0]
         V4, z, u_a, u_s = law
-        return _Record(s.x, u, s.x[0] - x_ref, s.x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
+        x = self.to_physical(s.x)
+        return _Record(x, u, x[0] - x_ref, x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
 
     def step(self, s: LoopState, k):
         """One control update k -> k+1: (next state, record at step start)."""
@@ -210,7 +233,7 @@ class _Loop(NamedTuple):
         if not self.sampled:
             return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True)
         r = self.r(t, s.ed)
-        meas = s.x[:4] + self.noise(k)
+        meas = self.to_physical(s.x)[:4] + self.noise(k)
         u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
 
         def substep(x, j):
@@ -235,7 +258,7 @@ def _bind(st: _Static, dyn: _Dyn, ed0) -> tuple[_Loop, LoopState]:
     dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
     loop = _Loop(st, dyn, ref, dist)
     x0 = dyn.x0
-    s0 = LoopState(x0, jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
+    s0 = LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
     return loop, s0
 
 
@@ -434,7 +457,7 @@ def _linear_modes_impl(st: _Static, init_trajectory: bool, dyn: _Dyn):
     loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init_trajectory))
     if loop.sampled:
         r = loop.r(0.0, s0.ed)
-        u = loop.control(s0.x[:4], s0.xi, s0.theta_hat, r)[0]
+        u = loop.control(loop.to_physical(s0.x)[:4], s0.xi, s0.theta_hat, r)[0]
         return jax.jacfwd(lambda x: loop.plant_rhs(0.0, x, u))(s0.x)
     flat, unravel = ravel_pytree(s0)
     return jax.jacfwd(lambda f: ravel_pytree(loop.rhs(0.0, unravel(f))[0])[0])(flat)

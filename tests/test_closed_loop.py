@@ -1,0 +1,90 @@
+"""Closed-loop simulation: exactness, Theorem 1 A and B, SciPy cross-check, status, transforms."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import ehs_jax as ej
+from ehs_jax import simulate as sim_mod
+
+REF = ej.sinusoid(0.05, 1.0)
+
+
+def _admissible_cases(key, n, bounds, model):
+    """theta in Omega; d = d_n + a sin(w t + phi) with a + Fc theta1max <= delta_d."""
+    k = jax.random.split(key, 7)
+    lo, hi = jnp.asarray(bounds.theta_min), jnp.asarray(bounds.theta_max)
+    theta = lo + jax.random.uniform(k[0], (n, 3)) * (hi - lo)
+    theta_hat0 = lo + jax.random.uniform(k[1], (n, 3)) * (hi - lo)
+    friction_gap = model.Fc * hi[0]  # |Fc (sgn - tanh)| / m <= Fc theta1max
+    a = jax.random.uniform(k[2], (n,)) * (bounds.delta_d - friction_gap)
+    omega = jax.random.uniform(k[3], (n,), minval=2.0, maxval=20.0)
+    phase = jax.random.uniform(k[4], (n,), maxval=2 * jnp.pi)
+    x0 = jnp.stack([0.01 * jax.random.normal(k[5], (n,)), jnp.zeros(n),
+                    1e5 * jax.random.normal(k[6], (n,)), jnp.zeros(n)], axis=1)
+    return theta, theta_hat0, ej.SinusoidalDisturbance(theta[:, 1], a, omega, phase), x0
+
+
+def _plant_from_theta(model, theta):
+    return ej.replace(model, m=1.0 / theta[0], beta_e=theta[2] * model.Vt / 4.0)
+
+
+@pytest.fixture(scope="module")
+def batch_sim(model, gains, bounds):
+    """jit(vmap(simulate)) over true theta, estimates, disturbance and x0; compiled once per option set."""
+    cache = {}
+
+    def get(t_final, dt, save_every, controller_static="arc", **options):
+        key = (t_final, dt, save_every, controller_static, tuple(sorted(options.items())))
+        if key not in cache:
+            def one(theta, theta_hat0, dist, x0, config, g):
+                plant = _plant_from_theta(model, theta)
+                return ej.simulate(plant, model, g, bounds, REF, t_final=t_final, dt=dt, theta_hat0=theta_hat0,
+                                   disturbance=dist, x0=x0, controller=config, save_every=save_every, **options)
+            cache[key] = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None)))
+        return cache[key]
+
+    return get
+
+
+def test_nominal_backstepping_with_exact_model_tracks_to_round_off(model, gains, bounds):
+    d_n = 3.0
+    theta = ej.theta_from_plant(model, d_n)
+    sol = ej.simulate(model, model, gains, bounds, REF, t_final=2.0, dt=1e-4, theta_hat0=theta,
+                      disturbance=ej.ConstantDisturbance(d_n), controller="nominal", plant_friction="tanh",
+                      save_every=10)
+    assert int(sol.status) == 0
+    assert float(jnp.max(jnp.abs(sol.e1))) < 1e-13          # e1 = x_L - x1d: round-off
+    assert float(jnp.max(sol.V4)) < 1e-20
+    # e = x_L - x_Ld carries only the initialization filter's own decaying transient
+    ed = sol.e - sol.e1
+    assert float(jnp.max(jnp.abs(ed))) > 1e-3 and float(jnp.max(jnp.abs(ed[sol.t > 1.0]))) < 1e-12
+
+
+def test_theorem1a_bound_holds_at_every_step(batch_sim, model, gains, bounds):
+    theta, theta_hat0, dist, x0 = _admissible_cases(jax.random.key(1), 16, bounds, model)
+    # dt = 1e-5: the theory-conformant robust gains grow with |z| and make some
+    # admissible cases too stiff for 2e-5 (flagged DIVERGED there, see design notes)
+    sol = batch_sim(0.3, 1e-5, 1)(theta, theta_hat0, dist, x0, ej.ARC, gains)
+    assert np.all(np.asarray(sol.status) == 0)
+    V4, bound = np.asarray(sol.V4), np.asarray(sol.V4_bound)
+    assert np.all(V4[:, 0] <= 1e-12 * bound[0, -1])          # V4(0) = 0 by trajectory initialization
+    ratio = V4[:, 1:] / bound[:, 1:]                         # every step after t = 0
+    assert np.all(ratio <= 1.0), float(np.max(ratio))
+    # the bound is not vacuous here: V4 reaches a visible fraction of it
+    assert float(np.max(ratio)) > 1e-4
+
+
+def test_theorem1b_adaptation_beats_drc_tenfold_without_uncertain_nonlinearity(batch_sim, model, gains, bounds):
+    theta, theta_hat0, _, x0 = _admissible_cases(jax.random.key(2), 4, bounds, model)
+    constant = ej.SinusoidalDisturbance(theta[:, 1], jnp.zeros(4), jnp.ones(4), jnp.zeros(4))  # d~ = 0
+    g = dataclasses.replace(gains, gamma=100.0 * np.asarray(gains.gamma))
+    run = batch_sim(2.0, 2e-5, 50, plant_friction="tanh")
+    arc, drc = run(theta, theta_hat0, constant, x0, ej.ARC, g), run(theta, theta_hat0, constant, x0, ej.DRC, g)
+    final = lambda s: np.asarray(ej.rms(s.e, s.t, 1.75))
+    assert np.all(np.asarray(arc.status) == 0) and np.all(np.asarray(drc.status) == 0)
+    assert np.all(final(arc) * 10.0 <= final(drc)), (final(arc), final(drc))
