@@ -4,6 +4,7 @@ systems under nonlinear adaptive robust control (ARC).
 Call :func:`enable_x64` once at program start; simulation is meant for float64.
 """
 
+from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, compare_controllers, default_benchmark
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
 from .disturbances import ConstantDisturbance, SinusoidalDisturbance
 from .integrators import rk4_stability, rk4_step
@@ -14,12 +15,13 @@ from .plant import friction, load_flow, load_flow_gain, plant_rhs, plant_rhs_ful
 from .precision import enable_x64, x64_enabled
 from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
-from .simulate import CONTROLLERS, LoopState, Solution, Status, resolve_controller, simulate
+from .simulate import CONTROLLERS, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",
     "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",
     "ConstantDisturbance", "SinusoidalDisturbance",
     "rk4_stability", "rk4_step",
@@ -30,6 +32,7 @@ __all__ = [
     "enable_x64", "x64_enabled",
     "smooth_projection",
     "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",
-    "CONTROLLERS", "LoopState", "Solution", "Status", "resolve_controller", "simulate",
+    "CONTROLLERS", "ClosedLoopODE", "LoopState", "Solution", "Status", "closed_loop_ode", "resolve_controller",
+    "simulate",
     "filter_coefficients", "initial_planning_error", "reference_with_filter",
 ]

@@ -16,21 +16,36 @@ def _axpy(a, x, y):
     return jax.tree_util.tree_map(lambda xi, yi: yi + a * xi, x, y)
 
 
+_C = (0.0, 0.5, 0.5, 1.0)          # stage times
+_B = (1.0 / 6, 2.0 / 6, 2.0 / 6, 1.0 / 6)  # weights
+
+
 def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False):
     """One RK4 step of y' = f(t, y) over a pytree state y.
 
+    The four stages run as a ``lax.scan``, so ``f`` is traced and compiled
+    once rather than four times: the closed-loop law is a large program and
+    this divides compile time (and the size of its derivatives) by about four.
     With ``has_aux`` f returns (dy, aux) and the step returns (y_next, aux of
     the first stage), i.e. the aux at (t, y) comes for free.
     """
     def call(tt, yy):
-        return f(tt, yy) if has_aux else (f(tt, yy), None)
+        return f(tt, yy) if has_aux else (f(tt, yy), ())
 
-    k1, aux = call(t, y)
-    k2, _ = call(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-    k3, _ = call(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-    k4, _ = call(t + dt, _axpy(dt, k3, y))
-    y_next = jax.tree_util.tree_map(
-        lambda yi, a, b, c, d: yi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4)
+    k_shape, aux_shape = jax.eval_shape(call, t, y)
+    zeros = lambda tree: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
+    dtype = jnp.result_type(*jax.tree_util.tree_leaves(y))
+    coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype), jnp.arange(4))
+
+    def stage(carry, c_b_i):
+        k_prev, acc, aux = carry
+        c, b, i = c_b_i
+        k, a = call(t + c * dt, _axpy(c * dt, k_prev, y))
+        aux = jax.tree_util.tree_map(lambda new, old: jnp.where(i == 0, new, old), a, aux)
+        return (k, _axpy(b, k, acc), aux), None
+
+    (_, incr, aux), _ = jax.lax.scan(stage, (zeros(k_shape), zeros(k_shape), zeros(aux_shape)), coeffs)
+    y_next = _axpy(dt, incr, y)
     return (y_next, aux) if has_aux else y_next
 
 

@@ -12,6 +12,7 @@ bit-field.  Bad configuration raises ``ValueError`` before anything runs.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -32,7 +33,8 @@ from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
 from .precision import warn_if_not_x64
 from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
 
-__all__ = ["Status", "Solution", "LoopState", "simulate", "CONTROLLERS", "resolve_controller"]
+__all__ = ["Status", "Solution", "LoopState", "simulate", "CONTROLLERS", "resolve_controller",
+           "ClosedLoopODE", "closed_loop_ode"]
 
 Array = Any
 
@@ -346,7 +348,7 @@ def _is_traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
 
 
-def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
+def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
              ref: Callable, *, t_final: float, dt: float, theta_hat0: Array,
              disturbance: Callable | None = None, x0: Array | None = None,
              controller: str | ARCConfig = "arc", valve: str = "reduced",
@@ -354,42 +356,8 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True,
              save_every: int = 1, divergence_threshold: Array = 1.0,
-             check_dt: bool = True) -> Solution:
-    """Simulate the closed loop from t = 0 to t_final.
-
-    Args:
-      plant: the true plant.  model: the controller's nominal plant.
-      g: :class:`ARCGains` for the ARC family, :class:`PIDGains` for "pid".
-      b: uncertainty :class:`Bounds` (unused by PID; may be None there).
-      ref: reference, a callable pytree t -> (5,) (see :mod:`ehs_jax.references`).
-      t_final, dt: horizon and RK4 step [s]; concrete numbers, t_final/dt integer.
-      theta_hat0: (3,) initial estimates of (1/m, d_n, 4 beta_e/Vt).
-      disturbance: d(t, x) -> m/s^2 added to the load acceleration (x the true
-        plant state); a pytree (e.g. :class:`SinusoidalDisturbance`) stays
-        traceable, a plain function is static (reuse the object to avoid recompiles).
-      x0: initial plant state (4,) or, for the full valve, (6,); default rest at 0.
-      controller: "arc" (default), "drc", "ac", "nominal", "arc-practical",
-        "pid", or an :class:`ARCConfig`.
-      valve: "reduced" (first-order valve (5), the design model) or "full"
-        (third-order valve (4) as unmodeled dynamics).
-      plant_friction: "coulomb" (Fc sgn v, default) or "tanh" (smooth).
-      u_max: valve current limit [A]; None = no saturation.
-      control_dt: None for continuous-time control (the law is evaluated at
-        every RK4 stage); else the sampling period of a ZOH digital
-        controller, a multiple of dt: the plant takes control_dt/dt RK4
-        sub-steps per sample, xi and theta_hat are updated by forward Euler
-        and the trajectory filter by its exact transition matrix.
-      noise_std: (4,) std of additive measurement noise on (x_L, v, P_L, x_v),
-        drawn once per control update (per step when continuous); needs noise_key.
-      init_trajectory: trajectory initialization (53), so that V4(0) = 0;
-        False starts the filter at x_Ld (no effect on PID, which tracks x_Ld).
-      save_every: save one point every this many control updates.
-      divergence_threshold: |x_L - x_Ld| [m] beyond which a run is flagged DIVERGED.
-      check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
-        a stable linear mode of the closed loop at t = 0.
-    Returns:
-      :class:`Solution`; arrays have n = n_updates / save_every + 1 points.
-    """
+             check_dt: bool = True):
+    """Validate the inputs of :func:`simulate`; return (static config, init flag, traced inputs)."""
     warn_if_not_x64()
     law = resolve_controller(controller)
     is_pid = law == "pid"
@@ -449,7 +417,7 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
                jnp.asarray(divergence_threshold, dtype))
     if check_dt and not _is_traced(dyn):
         _check_rk4_stability(st, bool(init_trajectory), dyn)
-    return _run_jit(st, bool(init_trajectory), dyn)
+    return st, bool(init_trajectory), dyn
 
 
 def _linear_modes_impl(st: _Static, init_trajectory: bool, dyn: _Dyn):
@@ -467,7 +435,9 @@ _linear_modes_jit = jax.jit(_linear_modes_impl, static_argnums=(0, 1))
 
 
 def _check_rk4_stability(st: _Static, init_trajectory: bool, dyn: _Dyn) -> None:
-    jac = np.asarray(_linear_modes_jit(st, init_trajectory, dyn))
+    # the horizon and saving do not change the modes: share one compilation
+    st_modes = dataclasses.replace(st, n_control=1, save_every=1)
+    jac = np.asarray(_linear_modes_jit(st_modes, init_trajectory, dyn))
     if not np.all(np.isfinite(jac)):
         return  # an ill-posed start is reported per case by the run itself
     lam = np.linalg.eigvals(jac)
@@ -481,3 +451,82 @@ def _check_rk4_stability(st: _Static, init_trajectory: bool, dyn: _Dyn) -> None:
             f"dt = {st.dt:g} s is too large for RK4: the closed loop has a stable mode at "
             f"lambda = {fastest:.4g} 1/s at t = 0 that RK4 amplifies (|R(lambda dt)| = "
             f"{growth[bad].max():.3g} > 1). Use dt below about {limit:.3g} s.")
+
+
+def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
+             ref: Callable, *, t_final: float, dt: float, theta_hat0: Array, **options) -> Solution:
+    """Simulate the closed loop from t = 0 to t_final.
+
+    Args:
+      plant: the true plant.  model: the controller's nominal plant.
+      g: :class:`ARCGains` for the ARC family, :class:`PIDGains` for "pid".
+      b: uncertainty :class:`Bounds` (unused by PID; may be None there).
+      ref: reference, a callable pytree t -> (5,) (see :mod:`ehs_jax.references`).
+      t_final, dt: horizon and RK4 step [s]; concrete numbers, t_final/dt integer.
+      theta_hat0: (3,) initial estimates of (1/m, d_n, 4 beta_e/Vt).
+    Keyword options:
+      disturbance: d(t, x) -> m/s^2 added to the load acceleration (x the true
+        plant state); a pytree (e.g. :class:`SinusoidalDisturbance`) stays
+        traceable, a plain function is static (reuse the object to avoid recompiles).
+      x0: initial plant state (4,) or, for the full valve, (6,); default rest at 0.
+      controller: "arc" (default), "drc", "ac", "nominal", "arc-practical",
+        "pid", or an :class:`ARCConfig`.
+      valve: "reduced" (first-order valve (5), the design model) or "full"
+        (third-order valve (4) as unmodeled dynamics).
+      plant_friction: "coulomb" (Fc sgn v, default) or "tanh" (smooth).
+      u_max: valve current limit [A]; None = no saturation.
+      control_dt: None for continuous-time control (the law is evaluated at
+        every RK4 stage); else the sampling period of a ZOH digital
+        controller, a multiple of dt: the plant takes control_dt/dt RK4
+        sub-steps per sample, xi and theta_hat are updated by forward Euler
+        and the trajectory filter by its exact transition matrix.
+      noise_std: (4,) std of additive measurement noise on (x_L, v, P_L, x_v),
+        drawn once per control update (per step when continuous); needs noise_key.
+      init_trajectory: trajectory initialization (53), so that V4(0) = 0
+        (default True); False starts the filter at x_Ld.  PID tracks x_Ld.
+      save_every: save one point every this many control updates (default 1).
+      divergence_threshold: |x_L - x_Ld| [m] beyond which a run is flagged
+        DIVERGED (default 1.0).
+      check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
+        a stable linear mode of the closed loop at t = 0 (default True).
+    Returns:
+      :class:`Solution`; arrays have n = n_updates / save_every + 1 points.
+    Raises:
+      ValueError: for bad configuration (checked on concrete values only).
+    """
+    st, init, dyn = _prepare(plant, model, g, b, ref, t_final=t_final, dt=dt, theta_hat0=theta_hat0, **options)
+    return _run_jit(st, init, dyn)
+
+
+class ClosedLoopODE(NamedTuple):
+    """The continuous-time closed loop as an ODE, for other integrators (SciPy, diffrax).
+
+    rhs(t, y) -> dy/dt and y0 are flat (n,) arrays over the integrated
+    coordinates (:class:`LoopState`, with Q_L in place of x_v for the
+    reduced valve); physical(y) -> (nx,) true plant state (x_L, v, P_L, x_v, ...).
+    """
+
+    rhs: Callable
+    y0: Array
+    physical: Callable
+    unravel: Callable
+
+
+def closed_loop_ode(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
+                    ref: Callable, *, theta_hat0: Array, **options) -> ClosedLoopODE:
+    """The same closed loop that :func:`simulate` integrates, continuous-time control.
+
+    Takes simulate's options except the horizon, sampling and saving ones.
+    """
+    for name in ("control_dt", "save_every", "t_final", "dt"):
+        if name in options:
+            raise ValueError(f"closed_loop_ode does not take {name!r}")
+    st, init, dyn = _prepare(plant, model, g, b, ref, t_final=1.0, dt=1.0, theta_hat0=theta_hat0,
+                             check_dt=False, **options)
+    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init))
+    y0, unravel = ravel_pytree(s0)
+
+    def rhs(t, y):
+        return ravel_pytree(loop.rhs(t, unravel(y))[0])[0]
+
+    return ClosedLoopODE(rhs, y0, lambda y: loop.to_physical(unravel(y).x), unravel)
