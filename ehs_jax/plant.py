@@ -50,7 +50,7 @@ def load_flow(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> 
 
 
 def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> tuple[Array, Array, Array]:
-    x_L, v, P_L, x_v = x[0], x[1], x[2], x[3]
+    v, P_L, x_v = x[1], x[2], x[3]
     dx_L = v
     dv = (p.A * P_L - p.b * v - friction(v, p, friction_model)) / p.m + d
     dP_L = p.theta3 * (-p.A * v - p.Ctm * P_L + load_flow(P_L, x_v, p))

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
@@ -148,6 +147,7 @@ class _Loop(NamedTuple):
     dyn: _Dyn
     ref: Callable
     dist: Callable | None
+    transition: Array  # (4, 4) exact ZOH transition of the trajectory filter over control_dt
 
     @property
     def sampled(self) -> bool:
@@ -244,32 +244,25 @@ class _Loop(NamedTuple):
 
         x_next, _ = jax.lax.scan(substep, s.x, jnp.arange(self.st.n_sub))
         Ts = self.control_dt
-        ed_next = self.filter_transition() @ s.ed
+        ed_next = self.transition @ s.ed
         s_next = LoopState(x_next, s.xi + Ts * (meas[0] - r[0]), s.theta_hat + Ts * thd, ed_next)
         return s_next, self.record(t, s, r, u, law)
 
-    def filter_transition(self):
-        if self.st.law == "pid":
-            return jnp.eye(4, dtype=self.dyn.x0.dtype)
-        return jax.scipy.linalg.expm(filter_matrix(self.dyn.gains.filter_pole) * self.control_dt)
 
-
-
-def _bind(st: _Static, dyn: _Dyn, ed0) -> tuple[_Loop, LoopState]:
+def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopState]:
+    """The closed loop for one configuration, and its initial state."""
     ref = _tree.combine(dyn.ref, st.ref)
     dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
-    loop = _Loop(st, dyn, ref, dist)
     x0 = dyn.x0
-    s0 = LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
-    return loop, s0
-
-
-def _initial_ed(st: _Static, dyn: _Dyn, init_trajectory: bool):
-    x0 = dyn.x0
-    if st.law == "pid" or not init_trajectory:
-        return jnp.zeros(4, x0.dtype)
-    ref = _tree.combine(dyn.ref, st.ref)
-    return initial_planning_error(x0[:4], dyn.theta_hat0, ref(jnp.zeros((), x0.dtype)), dyn.model, dyn.bounds)
+    filtered = st.law != "pid"
+    loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=x0.dtype))
+    if filtered and loop.sampled:  # loop-invariant: computed once here, not per control update
+        loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(dyn.gains.filter_pole) * loop.control_dt))
+    if filtered and init_trajectory:
+        ed0 = initial_planning_error(x0[:4], dyn.theta_hat0, ref(jnp.zeros((), x0.dtype)), dyn.model, dyn.bounds)
+    else:
+        ed0 = jnp.zeros(4, x0.dtype)
+    return loop, LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
 
 
 def _finite(tree) -> Array:
@@ -277,7 +270,7 @@ def _finite(tree) -> Array:
 
 
 def _run(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
-    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init_trajectory))
+    loop, s0 = _bind(st, dyn, init_trajectory)
     n_steps, S = st.n_control, st.save_every
     n_save = n_steps // S
 
@@ -312,8 +305,7 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
         bound = jnp.full_like(t, jnp.nan)
     else:
         bound = dyn.gains.theorem_bound(t)
-    return Solution(t, recs.x, recs.u, recs.e, recs.e1, recs.x_ref, recs.V4, bound, recs.theta_hat,
-                    recs.z, recs.u_a, recs.u_s, status)
+    return Solution(t=t, V4_bound=bound, status=status, **recs._asdict())
 
 
 _run_jit = jax.jit(_run, static_argnums=(0, 1))
@@ -422,7 +414,7 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
 
 def _linear_modes_impl(st: _Static, init_trajectory: bool, dyn: _Dyn):
     """Eigen-inputs: the Jacobian at t = 0 of what RK4 integrates with step dt."""
-    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init_trajectory))
+    loop, s0 = _bind(st, dyn, init_trajectory)
     if loop.sampled:
         r = loop.r(0.0, s0.ed)
         u = loop.control(loop.to_physical(s0.x)[:4], s0.xi, s0.theta_hat, r)[0]
@@ -523,7 +515,7 @@ def closed_loop_ode(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGai
             raise ValueError(f"closed_loop_ode does not take {name!r}")
     st, init, dyn = _prepare(plant, model, g, b, ref, t_final=1.0, dt=1.0, theta_hat0=theta_hat0,
                              check_dt=False, **options)
-    loop, s0 = _bind(st, dyn, _initial_ed(st, dyn, init))
+    loop, s0 = _bind(st, dyn, init)
     y0, unravel = ravel_pytree(s0)
 
     def rhs(t, y):

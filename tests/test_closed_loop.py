@@ -6,10 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 import ehs_jax as ej
-from ehs_jax import simulate as sim_mod
 
 REF = ej.sinusoid(0.05, 1.0)
 
