@@ -67,10 +67,26 @@ ARC_PRACTICAL = ARCConfig(1.0, 0.0, 1.0)
 
 
 class _Point(NamedTuple):
-    x: Array          # (4,) measured x_L, v, P_L, x_v
+    """The measured point as scalar leaves, so that forward-mode derivatives
+    along one coordinate skip every operation that does not depend on it
+    (JAX propagates symbolic zero tangents per leaf)."""
+
+    x: tuple          # 4 scalars: x_L, v, P_L, x_v
     xi: Array         # () integral of e1
-    theta_hat: Array  # (3,) unprojected estimates
-    r: Array          # (5,) x1d and its first four derivatives
+    theta_hat: tuple  # 3 scalars: unprojected estimates
+    r: tuple          # 5 scalars: x1d and its first four derivatives
+
+
+def _point(x: Array, xi: Array, theta_hat: Array, r: Array) -> _Point:
+    """Build a :class:`_Point` from arrays x (4,), xi (), theta_hat (3,), r (5,)."""
+    dtype = jnp.result_type(float)
+    x, theta_hat, r = (jnp.asarray(a, dtype) for a in (x, theta_hat, r))
+    return _Point(tuple(x[i] for i in range(4)), jnp.asarray(xi, dtype),
+                  tuple(theta_hat[i] for i in range(3)), tuple(r[i] for i in range(5)))
+
+
+# leaf indices of a flattened _Point
+_X2, _X3, _XI, _THETA, _R = 1, 2, 4, 5, 8
 
 
 class _Law(NamedTuple):
@@ -87,8 +103,10 @@ class _Partials(NamedTuple):
     dot_c: Array    # calculable time derivative (23)/(38)
 
 
-def _theta_pi(th: Array, law: _Law) -> Array:
-    return smooth_projection(th, law.b.theta_min, law.b.theta_max, law.b.eps_theta)
+def _theta_pi(th: tuple, law: _Law) -> tuple:
+    """Projected estimates, one component at a time (keeps their tangents separate)."""
+    b = law.b
+    return tuple(smooth_projection(th[i], b.theta_min[i], b.theta_max[i], b.eps_theta[i]) for i in range(3))
 
 
 def _model_friction(x2: Array, law: _Law) -> Array:
@@ -106,39 +124,53 @@ def _load_flow(P: _Point, law: _Law) -> Array:
     return load_flow(P.x[2], P.x[3], law.p, _MIN_DROP_FRACTION * law.p.Ps)
 
 
-def _calculable_flow(P: _Point, law: _Law) -> _Point:
-    """The calculable part of dP/dt (9): a tangent vector at P."""
+def _calculable_flow_nonzero(P: _Point, law: _Law) -> dict:
+    """The calculable part of dP/dt (9) as {leaf index: component}.  The
+    x_v, theta_hat and x1d^(4) components are zero and left out."""
     thp = _theta_pi(P.theta_hat, law)
     f2, f3 = _flow_terms(P, law)
     x2_dot = thp[0] * f2 + thp[1]
     x3_dot = thp[2] * (f3 + _load_flow(P, law))
-    zero = jnp.zeros_like(P.x[0])
-    x_dot = jnp.stack([P.x[1], x2_dot, x3_dot, zero])
-    r_dot = jnp.concatenate([P.r[1:], jnp.zeros_like(P.r[:1])])
-    return _Point(x_dot, P.x[0] - P.r[0], jnp.zeros_like(P.theta_hat), r_dot)
+    flow = {0: P.x[1], _X2: x2_dot, _X3: x3_dot, _XI: P.x[0] - P.r[0]}
+    flow.update({_R + j: P.r[j + 1] for j in range(4)})
+    return flow
+
+
+def _calculable_flow(P: _Point, law: _Law) -> _Point:
+    """The calculable part of dP/dt (9): a tangent vector at P."""
+    leaves, treedef = jax.tree_util.tree_flatten(P)
+    flow = _calculable_flow_nonzero(P, law)
+    return jax.tree_util.tree_unflatten(treedef, [flow.get(i, jnp.zeros_like(a)) for i, a in enumerate(leaves)])
+
+
+def _directional(fn, P: _Point, law: _Law, tangent: dict):
+    """jvp of fn(P, law) -> (value, aux) along a tangent given on a few leaves only."""
+    leaves, treedef = jax.tree_util.tree_flatten(P)
+    active = sorted(tangent)
+
+    def along(*values):
+        moved = list(leaves)
+        for i, v in zip(active, values):
+            moved[i] = v
+        return fn(jax.tree_util.tree_unflatten(treedef, moved), law)
+
+    return jax.jvp(along, tuple(leaves[i] for i in active), tuple(tangent[i] for i in active), has_aux=True)
 
 
 def _partials(fn, P: _Point, law: _Law):
-    """Value, aux and all partials that the next step needs, by one batched jvp.
+    """Value, aux and all partials that the next step needs, by forward mode.
 
-    ``fn(P, law) -> (value, aux)``.  The six tangents are e_x2, e_x3,
-    e_theta1..3 and the calculable flow at P.
+    ``fn(P, law) -> (value, aux)``.  The six directions are e_x2, e_x3,
+    e_theta1..3 and the calculable flow at P.  Each is a separate jvp over
+    the leaves it moves, so a unit direction costs only the operations that
+    depend on its coordinate; XLA merges the repeated primal computations.
     """
-    flow = _calculable_flow(P, law)
-    eye4, eye3 = jnp.eye(4, dtype=P.x.dtype), jnp.eye(3, dtype=P.x.dtype)
-    z4, z3 = jnp.zeros((3, 4), P.x.dtype), jnp.zeros((2, 3), P.x.dtype)
-    tangents = _Point(
-        x=jnp.concatenate([eye4[1:3], z4, flow.x[None]]),
-        xi=jnp.concatenate([jnp.zeros(5, P.x.dtype), flow.xi[None]]),
-        theta_hat=jnp.concatenate([z3, eye3, flow.theta_hat[None]]),
-        r=jnp.concatenate([jnp.zeros((5, 5), P.x.dtype), flow.r[None]]),
-    )
-
-    def directional(t):
-        return jax.jvp(lambda q: fn(q, law), (P,), (t,), has_aux=True)
-
-    value, deriv, aux = jax.vmap(directional, out_axes=(None, 0, None))(tangents)
-    return value, _Partials(deriv[0], deriv[1], deriv[2:5], deriv[5]), aux
+    one = jnp.ones_like(P.xi)
+    units = [{_X2: one}, {_X3: one}] + [{_THETA + i: one} for i in range(3)]
+    results = [_directional(fn, P, law, t) for t in units + [_calculable_flow_nonzero(P, law)]]
+    value, _, aux = results[0]
+    d = [r[1] for r in results]
+    return value, _Partials(d[0], d[1], jnp.stack(d[2:5]), d[5]), aux
 
 
 def _robust_gain(theory_h: Array, k_s: Array, law: _Law) -> Array:
@@ -274,15 +306,12 @@ def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantP
       u [A], theta_hat_dot (3,), diag: dict with z2, z3, z4, V4, alpha2,
       alpha3, u_a, u_s, h2, h3, h4, Q_L, e1, tau4 (3,).
     """
-    dtype = jnp.result_type(float)
-    P = _Point(jnp.asarray(x, dtype), jnp.asarray(xi, dtype), jnp.asarray(theta_hat, dtype), jnp.asarray(r, dtype))
-    return _step3(P, _Law(p_model, g, b, config))
+    return _step3(_point(x, xi, theta_hat, r), _Law(p_model, g, b, config))
 
 
 def lyapunov_V4(x, xi, theta_hat, r, p_model, g, b, config: ARCConfig = ARC) -> Array:
     """V4 = (w2 z2^2 + w3 z3^2 + w4 z4^2)/2 (39) at one state, as a differentiable function."""
-    dtype = jnp.result_type(float)
-    P = _Point(jnp.asarray(x, dtype), jnp.asarray(xi, dtype), jnp.asarray(theta_hat, dtype), jnp.asarray(r, dtype))
+    P = _point(x, xi, theta_hat, r)
     law = _Law(p_model, g, b, config)
     alpha3, s2 = _step2(P, law)
     z4 = _load_flow(P, law) - alpha3

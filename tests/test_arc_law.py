@@ -26,7 +26,7 @@ def _random_point(rng, bounds, near_zero=False):
     th = bounds.theta_min - 2 * bounds.eps_theta + rng.uniform(size=3) * (
         bounds.theta_max - bounds.theta_min + 4 * bounds.eps_theta)
     r = rng.normal(size=5) * np.array([0.05, 0.3, 2.0, 10.0, 80.0])
-    return arc_mod._Point(jnp.asarray(x), jnp.asarray(rng.normal() * 0.01), jnp.asarray(th), jnp.asarray(r))
+    return arc_mod._point(x, rng.normal() * 0.01, th, r)
 
 
 def _law(model, gains, bounds, config=ej.ARC):
@@ -41,8 +41,9 @@ def _fd(fn, P, tangent, h):
 
 def _unit(P, field, index, scale):
     t = jax.tree_util.tree_map(jnp.zeros_like, P)
-    arr = getattr(t, field)
-    return t._replace(**{field: arr.at[index].set(scale) if arr.ndim else jnp.asarray(scale)})
+    leaves = list(getattr(t, field))
+    leaves[index] = jnp.asarray(scale)
+    return t._replace(**{field: tuple(leaves)})
 
 
 @pytest.mark.parametrize("step", ["alpha2", "alpha3"])
@@ -60,7 +61,7 @@ def test_autodiff_partials_match_finite_differences(step, rng, model, gains, bou
         checks += [(D.d_theta[i], _unit(P, "theta_hat", i, float(bounds.theta_max[i] - bounds.theta_min[i])))
                    for i in range(3)]
         for derivative, tangent in checks:
-            scale = float(jnp.max(jnp.abs(jnp.concatenate([tangent.x, tangent.theta_hat]))))
+            scale = float(jnp.max(jnp.abs(jnp.stack(tangent.x + tangent.theta_hat))))
             fd = _fd(value, P, tangent, 1e-6) / scale
             np.testing.assert_allclose(derivative, fd, rtol=2e-5, atol=1e-9 * (abs(float(fd)) + abs(float(value(P)))) / scale)
         # the calculable derivative is the directional derivative along the calculable flow
@@ -82,7 +83,7 @@ def _true_flow(P, u, theta_hat_dot, case, model, r5):
     dx = jnp.stack([x[1], th[0] * (p.A * x[2] - p.b * x[1] - F) + th[1] + case.d_tilde,
                     th[2] * (-p.A * x[1] - p.Ctm * x[2] + ej.load_flow(x[2], x[3], p)),
                     (-x[3] + p.K * u) / p.tau])
-    return arc_mod._Point(dx, x[0] - P.r[0], theta_hat_dot, jnp.concatenate([P.r[1:], r5[None]]))
+    return arc_mod._Point(tuple(dx), x[0] - P.r[0], tuple(theta_hat_dot), tuple(P.r[1:]) + (r5,))
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +93,7 @@ def lyapunov_check(model, gains, bounds):
         u, thd, diag = ej.arc_control(P.x, P.xi, P.theta_hat, P.r, model, gains, bounds, config)
         V4 = lambda Q: ej.lyapunov_V4(Q.x, Q.xi, Q.theta_hat, Q.r, model, gains, bounds, config)
         V, V_dot = jax.jvp(V4, (P,), (_true_flow(P, u, thd, case, model, r5),))
-        thp = ej.smooth_projection(P.theta_hat, bounds.theta_min, bounds.theta_max, bounds.eps_theta)
+        thp = ej.smooth_projection(jnp.stack(P.theta_hat), bounds.theta_min, bounds.theta_max, bounds.eps_theta)
         z = jnp.stack([diag["z2"], diag["z3"], diag["z4"]])
         w = jnp.stack([gains.w2, gains.w3, gains.w4])
         k = jnp.stack([gains.k2, gains.k3, gains.k4])
@@ -106,10 +107,12 @@ def _near_manifold(P, model, gains, bounds, rng, config):
     """Move x3, x4 so that z3, z4 are small: where the eps_V term of (51) matters."""
     law = _law(model, gains, bounds, config)
     z2_scale = 1e-3 * rng.normal()
-    x = P.x.at[1].set(P.r[1] - gains.kp * (P.x[0] - P.r[0]) - gains.kI * P.xi + z2_scale)
-    P = P._replace(x=x)
+    def with_x(P, i, value):
+        return P._replace(x=P.x[:i] + (jnp.asarray(value),) + P.x[i + 1:])
+
+    P = with_x(P, 1, P.r[1] - gains.kp * (P.x[0] - P.r[0]) - gains.kI * P.xi + z2_scale)
     alpha2 = arc_mod._step1(P, law)[0]
-    P = P._replace(x=P.x.at[2].set(alpha2 + 1e3 * rng.normal()))
+    P = with_x(P, 2, alpha2 + 1e3 * rng.normal())
     alpha3 = arc_mod._step2(P, law)[0]
     target = alpha3 + 1e-7 * rng.normal()
     lo, hi = -1e-2, 1e-2  # Q_L is increasing in x_v: bisection for Q_L(x_v) = target
@@ -119,7 +122,7 @@ def _near_manifold(P, model, gains, bounds, rng, config):
             lo = mid
         else:
             hi = mid
-    return P._replace(x=P.x.at[3].set(0.5 * (lo + hi)))
+    return with_x(P, 3, 0.5 * (lo + hi))
 
 
 def test_lemma3b_identity_for_adaptive_backstepping(lyapunov_check, rng, model, gains, bounds):
