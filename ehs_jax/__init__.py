@@ -4,9 +4,11 @@ systems under nonlinear adaptive robust control (ARC).
 Call :func:`enable_x64` once at program start; simulation is meant for float64.
 """
 
+from .batch import MATCHED, REALISTIC, BatchResult, Scenario, prepare_batch, run_batch, summarize
 from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, compare_controllers, default_benchmark
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
-from .disturbances import ConstantDisturbance, SinusoidalDisturbance
+from .cases import DISTURBANCE_KINDS, Cases, Spreads, case_count, sample_cases
+from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
 from .integrators import rk4_stability, rk4_step
 from .metrics import rms
 from .params import ARCGains, Bounds, PIDGains, PlantParams, default_bounds, replace, theta_from_plant
@@ -15,12 +17,15 @@ from .plant import friction, load_flow, load_flow_gain, plant_rhs, plant_rhs_ful
 from .precision import enable_x64, x64_enabled
 from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
-from .simulate import CONTROLLERS, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
+from .simulate import CONTROLLERS, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "MATCHED", "REALISTIC", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
+    "DISTURBANCE_KINDS", "Cases", "Spreads", "case_count", "sample_cases", "MultisineDisturbance",
+    "CaseMetrics",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",
     "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",
     "ConstantDisturbance", "SinusoidalDisturbance",

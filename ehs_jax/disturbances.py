@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["ConstantDisturbance", "SinusoidalDisturbance"]
+__all__ = ["ConstantDisturbance", "SinusoidalDisturbance", "MultisineDisturbance"]
 
 Array = Any
 
@@ -36,3 +36,28 @@ class SinusoidalDisturbance(NamedTuple):
 
     def __call__(self, t: Array, x: Array) -> Array:
         return self.offset + self.amplitude * jnp.sin(self.omega * t + self.phase)
+
+
+class MultisineDisturbance(NamedTuple):
+    """d = offset + sum_k amplitude_k sin(omega_k t + phase_k) [m/s^2].
+
+    offset is d_n (the paper's theta2); |d~| <= sum_k |amplitude_k|.  With one
+    nonzero tone this is a sinusoid, with none a constant, and with many tones
+    of random phase spread over a band it is band-limited noise (a random-phase
+    multisine: smooth, deterministic given its numbers, and differentiable).
+
+    Fields: offset (), amplitude (K,), omega (K,) [rad/s], phase (K,) [rad].
+    """
+
+    offset: Array
+    amplitude: Array
+    omega: Array
+    phase: Array
+
+    def __call__(self, t: Array, x: Array) -> Array:
+        return self.offset + jnp.sum(self.amplitude * jnp.sin(self.omega * t + self.phase), axis=-1)
+
+    @property
+    def bound(self) -> Array:
+        """sum_k |amplitude_k|, the bound on |d - offset|."""
+        return jnp.sum(jnp.abs(self.amplitude), axis=-1)

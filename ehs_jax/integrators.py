@@ -32,21 +32,23 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False):
     def call(tt, yy):
         return f(tt, yy) if has_aux else (f(tt, yy), ())
 
-    k_shape, aux_shape = jax.eval_shape(call, t, y)
-    zeros = lambda tree: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
+    # k has the structure of y; aux comes out as the scan's per-stage output, so
+    # nothing needs tracing f ahead of the scan (that would double the trace time)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, y)
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(y))
-    coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype), jnp.arange(4))
+    coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype))
 
-    def stage(carry, c_b_i):
-        k_prev, acc, aux = carry
-        c, b, i = c_b_i
-        k, a = call(t + c * dt, _axpy(c * dt, k_prev, y))
-        aux = jax.tree_util.tree_map(lambda new, old: jnp.where(i == 0, new, old), a, aux)
-        return (k, _axpy(b, k, acc), aux), None
+    def stage(carry, c_b):
+        k_prev, acc = carry
+        c, b = c_b
+        k, aux = call(t + c * dt, _axpy(c * dt, k_prev, y))
+        return (k, _axpy(b, k, acc)), aux
 
-    (_, incr, aux), _ = jax.lax.scan(stage, (zeros(k_shape), zeros(k_shape), zeros(aux_shape)), coeffs)
+    (_, incr), aux = jax.lax.scan(stage, (zeros, zeros), coeffs)
     y_next = _axpy(dt, incr, y)
-    return (y_next, aux) if has_aux else y_next
+    if not has_aux:
+        return y_next
+    return y_next, jax.tree_util.tree_map(lambda a: a[0], aux)
 
 
 def rk4_stability(z: Array) -> Array:

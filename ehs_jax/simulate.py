@@ -32,7 +32,7 @@ from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
 from .precision import warn_if_not_x64
 from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
 
-__all__ = ["Status", "Solution", "LoopState", "simulate", "CONTROLLERS", "resolve_controller",
+__all__ = ["Status", "Solution", "CaseMetrics", "LoopState", "simulate", "CONTROLLERS", "resolve_controller",
            "ClosedLoopODE", "closed_loop_ode"]
 
 Array = Any
@@ -63,6 +63,27 @@ class LoopState(NamedTuple):
     ed: Array         # (4,) planning error x1d - x_Ld and derivatives (trajectory filter)
 
 
+class CaseMetrics(NamedTuple):
+    """Scalar summaries of one run, accumulated at every control update (and t_final).
+
+    rms_e, max_e: RMS and max of |e| = |x_L - x_Ld| over t >= t_settle [m].
+    final_e: |e(t_final)| [m].  max_u: max |u| applied [A].
+    sat_frac: fraction of control updates with |u| >= u_limit.
+    max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
+      theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
+    status: int32 :class:`Status` bits.  Metrics of a DIVERGED run describe it
+      up to the failure only.
+    """
+
+    rms_e: Array
+    max_e: Array
+    final_e: Array
+    max_u: Array
+    sat_frac: Array
+    max_V4_ratio: Array
+    status: Array
+
+
 class Solution(NamedTuple):
     """Result of :func:`simulate`; arrays over the n saved times (leading axis).
 
@@ -71,9 +92,10 @@ class Solution(NamedTuple):
     x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
     state; V4_bound (n,) Theorem 1 A bound; theta_hat (n, 3); z (n, 3) =
     (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
-    int32 :class:`Status` bits.  V4, V4_bound, z, u_a, u_s are NaN for PID.
-    Control-side values (u, V4, z) at time t are those computed from the
-    state at t.
+    int32 :class:`Status` bits; metrics :class:`CaseMetrics` accumulated
+    at every control update (not only the saved ones).  V4, V4_bound, z,
+    u_a, u_s are NaN for PID.  Control-side values (u, V4, z) at time t are
+    those computed from the state at t.
     """
 
     t: Array
@@ -89,6 +111,7 @@ class Solution(NamedTuple):
     u_a: Array
     u_s: Array
     status: Array
+    metrics: CaseMetrics
 
     @property
     def ok(self) -> Array:
@@ -122,6 +145,9 @@ class _Static:
     noisy: bool
     ref: _tree.Static
     dist: _tree.Static | None
+    drift: bool = False      # beta_e drifts linearly in time
+    keep: tuple = ()         # record fields returned as trajectories (() = metrics only)
+    checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
 
 
 class _Dyn(NamedTuple):
@@ -138,6 +164,9 @@ class _Dyn(NamedTuple):
     noise_std: Array | None
     noise_key: Array | None
     e_max: Array
+    beta_drift: Array  # relative drift rate of beta_e [1/s]
+    t_settle: Array    # start of the e metrics [s]
+    u_limit: Array     # current counted by sat_frac [A]
 
 
 class _Loop(NamedTuple):
@@ -205,14 +234,22 @@ class _Loop(NamedTuple):
             return x
         return x.at[3].set(load_flow(x[2], x[3], self.dyn.plant))
 
+    def plant_at(self, t) -> PlantParams:
+        """The true plant at time t: beta_e(t) = beta_e (1 + beta_drift t) when drifting."""
+        p = self.dyn.plant
+        if not self.st.drift:
+            return p
+        return _with_fields(p, beta_e=p.beta_e * (1.0 + self.dyn.beta_drift * t))
+
     def plant_rhs(self, t, xs, u):
         """d/dt of the integrated plant coordinates."""
         x = self.to_physical(xs)
         d = 0.0 if self.dist is None else self.dist(t, x)
+        p = self.plant_at(t)
         if self.st.valve == "full":
-            return plant_rhs_full(x, u, self.dyn.plant, d, self.st.plant_friction)
-        dx = plant_rhs(x, u, self.dyn.plant, d, self.st.plant_friction)
-        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, self.dyn.plant), (x[2], x[3]), (dx[2], dx[3]))
+            return plant_rhs_full(x, u, p, d, self.st.plant_friction)
+        dx = plant_rhs(x, u, p, d, self.st.plant_friction)
+        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, p), (x[2], x[3]), (dx[2], dx[3]))
         return dx.at[3].set(dQ)
 
     def rhs(self, t, s: LoopState, noise=0.0):
@@ -265,50 +302,128 @@ def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopSta
     return loop, LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
 
 
+def _with_fields(obj, **changes):
+    """A copy of a parameter pytree with some leaves replaced, without re-validation (traced values)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(obj)
+    new = [changes.get(path[0].name, leaf) for path, leaf in leaves]
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+
 def _finite(tree) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
 
 
-def _run(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
+class _Acc(NamedTuple):
+    """Running sums and maxima behind :class:`CaseMetrics`."""
+
+    sum_e2: Array
+    n_late: Array
+    max_e: Array
+    max_u: Array
+    n_sat: Array
+    n_all: Array
+    max_ratio: Array
+    last_e: Array
+
+
+def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
+    dyn = loop.dyn
+    late = t >= dyn.t_settle
+    abs_e, abs_u = jnp.abs(rec.e), jnp.abs(rec.u)
+    if loop.st.law == "pid":
+        ratio = jnp.zeros_like(abs_e)
+    else:
+        bound = dyn.gains.theorem_bound(t)
+        positive = bound > 0
+        ratio = jnp.where(positive, rec.V4 / jnp.where(positive, bound, 1.0), 0.0)
+    return _Acc(acc.sum_e2 + jnp.where(late, rec.e ** 2, 0.0), acc.n_late + late.astype(abs_e.dtype),
+                jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
+                acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype), acc.n_all + 1.0,
+                jnp.maximum(acc.max_ratio, ratio), abs_e)
+
+
+def _metrics(acc: _Acc, status: Array, law: str) -> CaseMetrics:
+    ratio = jnp.full_like(acc.max_ratio, jnp.nan) if law == "pid" else acc.max_ratio
+    return CaseMetrics(jnp.sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), acc.max_e, acc.last_e, acc.max_u,
+                       acc.n_sat / acc.n_all, ratio, status)
+
+
+def _segment_length(n: int) -> int:
+    """The largest divisor of n not above sqrt(n): segments for sqrt(n)-memory checkpointing."""
+    root = int(np.ceil(np.sqrt(n)))
+    return max(d for d in range(1, root + 1) if n % d == 0)
+
+
+def _record_zeros(nx: int, dtype) -> "_Record":
+    scalar, three = jnp.zeros((), dtype), jnp.zeros(3, dtype)
+    return _Record(jnp.zeros(nx, dtype), scalar, scalar, scalar, scalar, scalar, three, three, scalar, scalar)
+
+
+def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
+    """(CaseMetrics, {field: (n_save + 1, ...)} of st.keep, or None when keep is empty).
+
+    The scan runs n_segments + 1 segments of S control updates; updates
+    k >= n_steps do not advance the state, and k = n_steps contributes the
+    record at t_final.  (Tracing the law once more for that last record
+    would double compile time; the S - 1 idle updates cost a fraction 1/n_segments.)
+    """
     loop, s0 = _bind(st, dyn, init_trajectory)
-    n_steps, S = st.n_control, st.save_every
-    n_save = n_steps // S
+    n_steps = st.n_control
+    S = st.save_every if st.keep else _segment_length(n_steps)
+    dtype = dyn.x0.dtype
 
     def guarded(carry, k):
-        s, status = carry
+        s, status, acc = carry
         s_new, rec = loop.step(s, k)
-        diverged = ~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max)
-        advance = (k < n_steps) & ((status & Status.DIVERGED) == 0) & ~diverged
+        live = k < n_steps
+        diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max))
+        advance = live & ((status & Status.DIVERGED) == 0) & ~diverged
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
         hit_pressure = jnp.abs(s_next.x[2]) >= dyn.plant.Ps
-        flags = (jnp.where((k < n_steps) & diverged, int(Status.DIVERGED), 0)
-                 | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0))
-        return (s_next, status | flags.astype(jnp.int32)), rec
+        flags = jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
+        updated = _accumulate(acc, rec, jnp.asarray(k, dtype) * loop.control_dt, loop)
+        acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k <= n_steps, a, b), updated, acc)
+        return (s_next, status | flags.astype(jnp.int32), acc), rec
 
-    rec_shape = jax.eval_shape(lambda s: loop.step(s, 0)[1], s0)
-    rec_zero = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), rec_shape)
+    if st.checkpoint:
+        guarded = jax.checkpoint(guarded)
+    zero_rec = _record_zeros(dyn.x0.shape[0], dtype)
+    kept_zero = {f: getattr(zero_rec, f) for f in st.keep}
 
-    def chunk(carry, kc):
+    def segment(carry, kc):
         def inner(c, j):
             state, kept = c
             state, rec = guarded(state, kc * S + j)
-            kept = jax.tree_util.tree_map(lambda new, old: jnp.where(j == 0, new, old), rec, kept)
+            kept = {f: jnp.where(j == 0, getattr(rec, f), old) for f, old in kept.items()}
             return (state, kept), None
 
-        (carry, rec), _ = jax.lax.scan(inner, (carry, rec_zero), jnp.arange(S))
-        return carry, rec
+        (carry, kept), _ = jax.lax.scan(inner, (carry, kept_zero), jnp.arange(S))
+        return carry, kept
 
-    status0 = jnp.zeros((), jnp.int32)
-    (_, status), recs = jax.lax.scan(chunk, (s0, status0), jnp.arange(n_save + 1))
-    t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (S * loop.control_dt)
-    if st.law == "pid":
-        bound = jnp.full_like(t, jnp.nan)
-    else:
-        bound = dyn.gains.theorem_bound(t)
-    return Solution(t=t, V4_bound=bound, status=status, **recs._asdict())
+    if st.checkpoint:
+        segment = jax.checkpoint(segment)
+    zero = jnp.zeros((), dtype)
+    carry0 = (s0, jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields)))
+    (_, status, acc), kept = jax.lax.scan(segment, carry0, jnp.arange(n_steps // S + 1))
+    metrics = _metrics(acc, status, st.law)
+    return metrics, (kept if st.keep else None)
 
 
-_run_jit = jax.jit(_run, static_argnums=(0, 1))
+def _solution(st: _Static, dyn: _Dyn, metrics: CaseMetrics, kept: dict) -> Solution:
+    """Solution from a run's output; fields not kept are None.  t and V4_bound are per saved time."""
+    n_save = st.n_control // st.save_every
+    t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
+    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t)
+    fields = {f: kept.get(f) for f in _Record._fields}
+    return Solution(t=t, V4_bound=bound, status=metrics.status, metrics=metrics, **fields)
+
+
+def _simulate(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
+    metrics, kept = _run(st, init_trajectory, dyn)
+    return _solution(st, dyn, metrics, kept)
+
+
+_simulate_jit = jax.jit(_simulate, static_argnums=(0, 1))
 
 
 def resolve_controller(controller) -> ARCConfig | str:
@@ -348,7 +463,8 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True,
              save_every: int = 1, divergence_threshold: Array = 1.0,
-             check_dt: bool = True):
+             beta_drift: Array | None = None, t_settle: Array | None = None,
+             u_limit: Array | None = None, check_dt: bool = True):
     """Validate the inputs of :func:`simulate`; return (static config, init flag, traced inputs)."""
     warn_if_not_x64()
     law = resolve_controller(controller)
@@ -401,12 +517,18 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
     if disturbance is not None and not callable(disturbance):
         raise ValueError("disturbance must be callable d(t, x) -> m/s^2")
 
+    t_settle = 0.5 * t_final if t_settle is None else t_settle
+    if u_limit is None:
+        u_limit = np.inf if u_max is None else u_max
     st = _Static("pid" if is_pid else "arc", valve, plant_friction, dt, n_control, n_sub, save_every,
-                 u_max is not None, noisy, ref_static, dist_static)
+                 u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
+                 keep=_Record._fields)
     dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
                theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
                noise_std if noisy else None, noise_key if noisy else None,
-               jnp.asarray(divergence_threshold, dtype))
+               jnp.asarray(divergence_threshold, dtype),
+               jnp.asarray(0.0 if beta_drift is None else beta_drift, dtype),
+               jnp.asarray(t_settle, dtype), jnp.asarray(u_limit, dtype))
     if check_dt and not _is_traced(dyn):
         _check_rk4_stability(st, bool(init_trajectory), dyn)
     return st, bool(init_trajectory), dyn
@@ -479,6 +601,10 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       save_every: save one point every this many control updates (default 1).
       divergence_threshold: |x_L - x_Ld| [m] beyond which a run is flagged
         DIVERGED (default 1.0).
+      beta_drift: relative drift rate of the true beta_e [1/s] (oil
+        temperature): beta_e(t) = beta_e (1 + beta_drift t); default none.
+      t_settle: start of the e metrics in ``Solution.metrics`` [s] (default t_final / 2).
+      u_limit: current counted by ``metrics.sat_frac`` [A] (default u_max, else none).
       check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
         a stable linear mode of the closed loop at t = 0 (default True).
     Returns:
@@ -487,7 +613,7 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       ValueError: for bad configuration (checked on concrete values only).
     """
     st, init, dyn = _prepare(plant, model, g, b, ref, t_final=t_final, dt=dt, theta_hat0=theta_hat0, **options)
-    return _run_jit(st, init, dyn)
+    return _simulate_jit(st, init, dyn)
 
 
 class ClosedLoopODE(NamedTuple):

@@ -1,0 +1,268 @@
+"""Batched robustness runs: one controller over thousands of uncertainty cases.
+
+:func:`run_batch` runs the same closed loop as :func:`ehs_jax.simulate` for
+every case of a :class:`~ehs_jax.Cases` batch.  The cases are processed in
+chunks (bounded memory at any n); each chunk is one ``jit(vmap(...))`` call
+whose case axis is sharded over the local devices with ``jax.sharding``
+(several CPU devices through ``XLA_FLAGS=--xla_force_host_platform_device_count=N``,
+or every GPU).  By default only per-case :class:`~ehs_jax.CaseMetrics` come
+back; decimated trajectories are optional.
+
+Multi-host: call ``jax.distributed.initialize()`` on every host first, then
+give each host its own slice of the cases (e.g. ``cases.take(slice(i, None,
+jax.process_count()))`` with ``i = jax.process_index()``) and run_batch over
+it on ``jax.local_devices()``; gather the per-case metrics (small) with
+``jax.experimental.multihost_utils.process_allgather``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from . import _tree
+from ._progress import progress_bar
+from .benchmark import Benchmark, default_benchmark
+from .cases import Cases, case_count
+from .simulate import CaseMetrics, Solution, Status, _Dyn, _prepare, _Record, _run, _solution, _Static, resolve_controller
+
+__all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize"]
+
+Array = Any
+
+
+class Scenario(NamedTuple):
+    """How the true loop departs from the design model; static configuration.
+
+    valve: "reduced" (5) or "full" (4, unmodeled third-order dynamics).
+    plant_friction: "coulomb" or "tanh".
+    u_max: valve current saturation [A], or None.
+    control_dt: ZOH sampling period [s] of a digital controller, or None (continuous).
+    position_noise, pressure_noise: RMS measurement noise on x_L [m] and P_L [Pa].
+    """
+
+    name: str = "matched"
+    valve: str = "reduced"
+    plant_friction: str = "coulomb"
+    u_max: float | None = None
+    control_dt: float | None = None
+    position_noise: float = 0.0
+    pressure_noise: float = 0.0
+
+    def options(self) -> dict:
+        """The :func:`ehs_jax.simulate` options of this scenario."""
+        opts = dict(valve=self.valve, plant_friction=self.plant_friction, u_max=self.u_max,
+                    control_dt=self.control_dt)
+        if self.position_noise or self.pressure_noise:
+            opts["noise_std"] = (self.position_noise, 0.0, self.pressure_noise, 0.0)
+        return opts
+
+
+MATCHED = Scenario()
+"""The paper's assumptions: reduced valve, continuous control, bounded d~."""
+REALISTIC = Scenario("realistic", valve="full", plant_friction="coulomb", u_max=0.03, control_dt=5e-4,
+                     position_noise=1e-6, pressure_noise=7e3)
+"""Full-order valve, Coulomb friction, |u| <= 30 mA, 2 kHz ZOH control,
+1 um RMS position noise and 0.1 % of Ps = 7 kPa RMS pressure noise."""
+
+
+class BatchResult(NamedTuple):
+    """Per-case results of :func:`run_batch` (NumPy arrays, leading axis n).
+
+    metrics: :class:`~ehs_jax.CaseMetrics`.
+    trajectories: a :class:`~ehs_jax.Solution` with a leading case axis
+      (only the requested fields; the others are None), or None.
+    controller, scenario: what ran.  wall_s: wall-clock time of the run [s].
+    """
+
+    controller: str
+    scenario: Scenario
+    metrics: CaseMetrics
+    trajectories: Solution | None
+    wall_s: float
+
+    @property
+    def n(self) -> int:
+        return int(self.metrics.status.shape[0])
+
+    @property
+    def unstable(self) -> np.ndarray:
+        """(n,) bool: the case diverged (Status.DIVERGED)."""
+        return (np.asarray(self.metrics.status) & int(Status.DIVERGED)) != 0
+
+    def summary(self, percentiles=(50, 95, 100)) -> dict:
+        """Percentiles of the metrics over the stable cases; see :func:`summarize`."""
+        return summarize(self.metrics, percentiles)
+
+
+def _percentiles(values: np.ndarray, percentiles) -> dict:
+    names = {50: "p50", 95: "p95", 100: "max"}
+    if values.size == 0:
+        return {names.get(q, f"p{q}"): None for q in percentiles}
+    return {names.get(q, f"p{q}"): float(np.percentile(values, q)) for q in percentiles}
+
+
+def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
+    """{metric: {p50, p95, max}} over the stable cases, plus the case counts.
+
+    Unstable cases are excluded from the percentiles (their metrics describe a
+    run cut short) and counted in ``unstable``; ``pressure_limit`` counts
+    cases whose |P_L| reached Ps.
+    """
+    status = np.asarray(metrics.status)
+    stable = (status & int(Status.DIVERGED)) == 0
+    out = {name: _percentiles(np.asarray(getattr(metrics, name))[stable], percentiles)
+           for name in CaseMetrics._fields if name != "status"}
+    out.update(n=int(status.size), unstable=int(np.sum(~stable)),
+               pressure_limit=int(np.sum((status & int(Status.PRESSURE_LIMIT)) != 0)))
+    return out
+
+
+def _case_dyn(st: _Static, dyn: _Dyn, case: Cases) -> _Dyn:
+    """The traced inputs of one case: the shared ones of dyn with the case's own."""
+    x0 = jnp.asarray(case.x0, dyn.x0.dtype)
+    if st.valve == "full":
+        x0 = jnp.concatenate([x0, jnp.zeros(2, x0.dtype)])
+    return dyn._replace(plant=case.plant, dist=_tree.partition(case.disturbance)[0], x0=x0,
+                        theta_hat0=case.theta_hat0, beta_drift=case.beta_drift,
+                        noise_key=case.noise_key if st.noisy else None)
+
+
+def _batch_impl(st: _Static, init: bool, dyn: _Dyn, cases: Cases):
+    return jax.vmap(lambda c: _run(st, init, _case_dyn(st, dyn, c)))(cases)
+
+
+_batch_jit = jax.jit(_batch_impl, static_argnums=(0, 1))
+
+
+def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
+                  scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
+                  t_settle: float | None = None, u_limit: float | None = None, save_every: int | None = None,
+                  fields=None, init_trajectory: bool = True, divergence_threshold: float = 1.0,
+                  checkpoint: bool = False, check_dt: bool = True):
+    """Validate a batch run and return (static config, init flag, shared traced inputs).
+
+    The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
+    tuning and worst-case search call it (or its gradient) directly.
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be an ehs_jax.Scenario, got {type(scenario).__name__}")
+    n = case_count(cases)
+    del n
+    setup = default_benchmark() if setup is None else setup
+    law = resolve_controller(controller)
+    pid = law == "pid"
+    if gains is None:
+        gains = setup.pid_gains if pid else setup.gains
+    t_final = setup.t_final if t_final is None else t_final
+    c0 = cases.case(0)
+    opts = scenario.options()
+    if "noise_std" in opts:
+        opts["noise_key"] = c0.noise_key
+    st, init, dyn = _prepare(c0.plant, setup.model, gains, None if pid else setup.bounds, setup.ref,
+                             t_final=t_final, dt=setup.dt if dt is None else dt, theta_hat0=c0.theta_hat0,
+                             disturbance=c0.disturbance, x0=c0.x0, controller=law,
+                             init_trajectory=init_trajectory, save_every=save_every or 1,
+                             divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
+                             t_settle=t_settle, u_limit=u_limit, check_dt=check_dt, **opts)
+    keep = () if save_every is None else _trajectory_fields(fields)
+    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint)
+    return st, init, dyn
+
+
+def _trajectory_fields(fields) -> tuple:
+    if fields is None:
+        return _Record._fields
+    fields = tuple(fields)
+    bad = [f for f in fields if f not in _Record._fields]
+    if bad or not fields:
+        raise ValueError(f"fields must be a non-empty subset of {_Record._fields}, got {fields!r}")
+    return fields
+
+
+def _chunks(n: int, chunk_size: int, n_devices: int) -> tuple[int, list[np.ndarray]]:
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    size = -(-min(chunk_size, n) // n_devices) * n_devices  # a multiple of the device count
+    # pad the last chunk with copies of the last case: one compiled shape for every chunk
+    return size, [np.minimum(np.arange(s, s + size), n - 1) for s in range(0, n, size)]
+
+
+def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
+              scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
+              t_settle: float | None = None, u_limit: float | None = None, chunk_size: int = 1024,
+              devices=None, save_every: int | None = None, fields=None, progress: bool = False,
+              init_trajectory: bool = True, divergence_threshold: float = 1.0) -> BatchResult:
+    """Run one controller on every case of a batch.
+
+    Args:
+      cases: :class:`~ehs_jax.Cases` (from :func:`~ehs_jax.sample_cases`).
+      controller: "arc", "drc", "ac", "nominal", "arc-practical", "pid" or an
+        :class:`~ehs_jax.ARCConfig`.
+      gains: :class:`~ehs_jax.ARCGains` / :class:`~ehs_jax.PIDGains`; default
+        those of ``setup``.
+      setup: the shared model, bounds, reference, dt and horizon
+        (:class:`~ehs_jax.Benchmark`; default :func:`~ehs_jax.default_benchmark`).
+        Its plant, disturbance and theta_hat0 are replaced by each case's.
+      scenario: :class:`Scenario` (default :data:`MATCHED`).
+      t_final, dt: override the setup's horizon and step [s].
+      t_settle: metrics of e start here [s] (default t_final / 2).
+      u_limit: the current [A] whose exceedance ``sat_frac`` counts (default
+        the scenario's u_max, else 0.03 A).
+      chunk_size: cases per compiled call (rounded up to a multiple of the
+        device count); memory grows with it, not with n.
+      devices: devices to shard each chunk over (default ``jax.local_devices()``).
+      save_every: also return trajectories decimated to one point every this
+        many control updates (default None: metrics only).
+      fields: which trajectory fields to keep (default all); e.g. ("e", "u").
+      progress: show a progress bar over chunks.
+      init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
+    Returns:
+      :class:`BatchResult`.  Unstable cases are flagged in metrics.status, never dropped.
+    Raises:
+      ValueError: empty batch, leaves of different lengths, or a bad option.
+    """
+    n = case_count(cases)
+    if u_limit is None:
+        u_limit = scenario.u_max if scenario.u_max is not None else 0.03
+    st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
+                                  dt=dt, t_settle=t_settle, u_limit=u_limit, save_every=save_every, fields=fields,
+                                  init_trajectory=init_trajectory, divergence_threshold=divergence_threshold)
+    devices = list(jax.local_devices() if devices is None else devices)
+    mesh = Mesh(np.array(devices), ("cases",))
+    shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())
+    dyn = jax.device_put(dyn, replicate)
+    size, index = _chunks(n, chunk_size, len(devices))
+    name = controller if isinstance(controller, str) else repr(controller)
+
+    start = time.perf_counter()
+    bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
+    pending, done = None, []
+    for i in range(len(index) + 1):
+        # dispatch chunk i before collecting chunk i - 1, so that the host's
+        # gather overlaps the devices' work
+        launched = None
+        if i < len(index):
+            launched = _batch_jit(st, init, dyn, jax.device_put(cases.take(index[i]), shard))
+        if pending is not None:
+            done.append(jax.device_get(pending))
+            bar.update(1)
+        pending = launched
+    bar.close()
+    metrics, record = _concatenate(done, n)
+    trajectories = None if record is None else _solution(st, dyn, metrics, record)
+    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start)
+
+
+def _concatenate(parts, n):
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *[p[0] for p in parts])
+    if parts[0][1] is None:
+        return metrics, None
+    record = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *[p[1] for p in parts])
+    return metrics, record
