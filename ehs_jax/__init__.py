@@ -8,6 +8,7 @@ from .batch import MATCHED, REALISTIC, BatchResult, Scenario, prepare_batch, run
 from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, compare_controllers, default_benchmark
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
 from .cases import DISTURBANCE_KINDS, Cases, Spreads, case_count, sample_cases
+from .devices import use_host_devices
 from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
 from .integrators import rk4_stability, rk4_step
 from .metrics import rms
@@ -18,6 +19,8 @@ from .precision import enable_x64, x64_enabled
 from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
 from .simulate import CONTROLLERS, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
+from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
+from .plots import plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
 
 __version__ = "0.1.0"
@@ -25,7 +28,8 @@ __version__ = "0.1.0"
 __all__ = [
     "MATCHED", "REALISTIC", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
     "DISTURBANCE_KINDS", "Cases", "Spreads", "case_count", "sample_cases", "MultisineDisturbance",
-    "CaseMetrics",
+    "use_host_devices", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
+    "CaseMetrics", "SearchBox", "WorstCase", "cases_from_unit", "worst_case_search",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",
     "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",
     "ConstantDisturbance", "SinusoidalDisturbance",

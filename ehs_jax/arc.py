@@ -94,6 +94,7 @@ class _Law(NamedTuple):
     g: ARCGains
     b: Bounds
     cfg: ARCConfig
+    partials: str = "sparse"  # how _partials linearizes (static): "sparse" or "dense"
 
 
 class _Partials(NamedTuple):
@@ -161,16 +162,31 @@ def _partials(fn, P: _Point, law: _Law):
     """Value, aux and all partials that the next step needs, by forward mode.
 
     ``fn(P, law) -> (value, aux)``.  The six directions are e_x2, e_x3,
-    e_theta1..3 and the calculable flow at P.  Each is a separate jvp over
-    the leaves it moves, so a unit direction costs only the operations that
-    depend on its coordinate; XLA merges the repeated primal computations.
+    e_theta1..3 and the calculable flow at P.  Two evaluation strategies give
+    the same numbers (to round-off):
+
+    * "sparse": one jvp per direction over only the leaves it moves, so a
+      unit direction costs only the operations that depend on its
+      coordinate (XLA merges the repeated primal work).  Fewest flops: the
+      choice for forward simulation.
+    * "dense": one jvp vmapped over the six stacked directions.  About 14x
+      the flops, but a far smaller program, whose derivatives (grad, jvp of
+      a whole simulation) compile and run much faster.
     """
     one = jnp.ones_like(P.xi)
     units = [{_X2: one}, {_X3: one}] + [{_THETA + i: one} for i in range(3)]
-    results = [_directional(fn, P, law, t) for t in units + [_calculable_flow_nonzero(P, law)]]
-    value, _, aux = results[0]
-    d = [r[1] for r in results]
-    return value, _Partials(d[0], d[1], jnp.stack(d[2:5]), d[5]), aux
+    flow = _calculable_flow_nonzero(P, law)
+    if law.partials == "sparse":
+        results = [_directional(fn, P, law, t) for t in units + [flow]]
+        value, _, aux = results[0]
+        d = [r[1] for r in results]
+        return value, _Partials(d[0], d[1], jnp.stack(d[2:5]), d[5]), aux
+    leaves, treedef = jax.tree_util.tree_flatten(P)
+    rows = [[t.get(i, jnp.zeros_like(a)) for i, a in enumerate(leaves)] for t in units + [flow]]
+    tangents = jax.tree_util.tree_unflatten(treedef, [jnp.stack(col) for col in zip(*rows)])
+    value, d, aux = jax.vmap(lambda t: jax.jvp(lambda q: fn(q, law), (P,), (t,), has_aux=True),
+                             out_axes=(None, 0, None))(tangents)
+    return value, _Partials(d[0], d[1], d[2:5], d[5]), aux
 
 
 def _robust_gain(theory_h: Array, k_s: Array, law: _Law) -> Array:
@@ -289,7 +305,7 @@ def _step3(P: _Point, law: _Law):
 
 
 def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantParams,
-                g: ARCGains, b: Bounds, config: ARCConfig = ARC):
+                g: ARCGains, b: Bounds, config: ARCConfig = ARC, partials: str = "sparse"):
     """Evaluate the ARC law at one measured state.
 
     Args:
@@ -302,11 +318,15 @@ def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantP
       g: gains.  b: uncertainty bounds.
       config: which terms are active (default: the paper's ARC with the
         theory-conformant robust terms).
+      partials: "sparse" (fewest flops, default) or "dense" (cheaper to
+        differentiate); the same law either way.
     Returns:
       u [A], theta_hat_dot (3,), diag: dict with z2, z3, z4, V4, alpha2,
       alpha3, u_a, u_s, h2, h3, h4, Q_L, e1, tau4 (3,).
     """
-    return _step3(_point(x, xi, theta_hat, r), _Law(p_model, g, b, config))
+    if partials not in ("sparse", "dense"):
+        raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
+    return _step3(_point(x, xi, theta_hat, r), _Law(p_model, g, b, config, partials))
 
 
 def lyapunov_V4(x, xi, theta_hat, r, p_model, g, b, config: ARCConfig = ARC) -> Array:

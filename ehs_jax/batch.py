@@ -103,6 +103,7 @@ class BatchResult(NamedTuple):
 
 def _percentiles(values: np.ndarray, percentiles) -> dict:
     names = {50: "p50", 95: "p95", 100: "max"}
+    values = values[~np.isnan(values)]  # e.g. V4 ratios of PID
     if values.size == 0:
         return {names.get(q, f"p{q}"): None for q in percentiles}
     return {names.get(q, f"p{q}"): float(np.percentile(values, q)) for q in percentiles}

@@ -148,6 +148,7 @@ class _Static:
     drift: bool = False      # beta_e drifts linearly in time
     keep: tuple = ()         # record fields returned as trajectories (() = metrics only)
     checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
+    partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
 
 
 class _Dyn(NamedTuple):
@@ -211,7 +212,8 @@ class _Loop(NamedTuple):
             nan = jnp.full_like(u, jnp.nan)
             out = (jnp.zeros_like(theta_hat), (nan, jnp.stack([nan, nan, nan]), nan, nan))
         else:
-            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config)
+            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config,
+                                       self.st.partials)
             out = (thd, (diag["V4"], jnp.stack([diag["z2"], diag["z3"], diag["z4"]]), diag["u_a"], diag["u_s"]))
         if self.st.saturate:
             u = jnp.clip(u, -d.u_max, d.u_max)

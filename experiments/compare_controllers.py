@@ -24,7 +24,7 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from results_io import save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 try:
     from tqdm import tqdm

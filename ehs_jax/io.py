@@ -1,4 +1,4 @@
-"""Atomic result writing for the experiments: an interrupted run never leaves a half-written file."""
+"""Atomic result files: an interrupted run never leaves a half-written JSON, PNG or checkpoint."""
 
 from __future__ import annotations
 
@@ -8,10 +8,13 @@ import os
 import tempfile
 from pathlib import Path
 
+__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path"]
+
 
 @contextlib.contextmanager
-def _atomic(path: Path):
+def atomic_path(path: Path):
     """Yield a temp path beside ``path``; rename it over ``path`` only on success."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=path.suffix)
     os.close(fd)
@@ -24,10 +27,12 @@ def _atomic(path: Path):
 
 
 def write_json_atomic(path: Path, data) -> None:
-    with _atomic(path) as tmp, open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
+    """json.dump(data) to path, atomically (strict JSON: NaN and inf are refused)."""
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
+        json.dump(data, f, indent=2, allow_nan=False)
 
 
 def save_figure_atomic(fig, path: Path, **kwargs) -> None:
-    with _atomic(path) as tmp:
+    """fig.savefig(path, **kwargs), atomically."""
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, **kwargs)

@@ -1,0 +1,207 @@
+"""Worst-case search: projected gradient ascent of the tracking error over the uncertainty set.
+
+The search moves, per start, six numbers scaled to the unit box q in [0, 1]^6:
+theta = (1/m, d_n, 4 beta_e/Vt) over Omega_theta, and one disturbance tone
+d~ = a sin(omega t + phi) with a in [0, a_max], omega in the band and phi in
+[0, 2 pi).  Every point of the box satisfies the paper's assumptions, so the
+worst case found is one the theorem covers.  Each iteration takes an optax
+step on -rms_e and projects back (clip; phi wraps).  Many random starts run at
+once under ``vmap``; the gradient of the whole simulation is forward mode
+(six tangents), the cheaper mode for six inputs.
+
+The search is compared with plain random sampling of the same box at the same
+number of simulations.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._progress import progress_bar
+from .batch import MATCHED, Scenario, _case_dyn, prepare_batch
+from .benchmark import Benchmark, default_benchmark
+from .cases import Cases
+from .disturbances import MultisineDisturbance
+from .params import theta_from_plant
+from .simulate import Status, _run
+
+__all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
+
+Array = Any
+
+N_SEARCH = 6
+
+
+class SearchBox(NamedTuple):
+    """The box searched: theta in [theta_min, theta_max], a in [0, amplitude], omega in band."""
+
+    theta_min: Array
+    theta_max: Array
+    amplitude: float
+    band: tuple = (2.0, 20.0)
+
+
+def _default_box(setup: Benchmark) -> SearchBox:
+    b, p = setup.bounds, setup.model
+    # keep |d~| + friction mismatch <= delta_d over the whole box (m >= 1/theta1max)
+    a_max = float(b.delta_d) - float(p.Fc) * float(b.theta_max[0])
+    if a_max <= 0:
+        raise ValueError("delta_d leaves no room for a disturbance tone beyond the friction mismatch")
+    return SearchBox(jnp.asarray(b.theta_min), jnp.asarray(b.theta_max), a_max)
+
+
+def cases_from_unit(q: Array, box: SearchBox, setup: Benchmark) -> Cases:
+    """Cases (leading axis n) from unit-box points q (n, 6); x0 = 0, theta_hat0 = the model's."""
+    q = jnp.asarray(q)
+    n = q.shape[0]
+    lo, hi = jnp.asarray(box.theta_min), jnp.asarray(box.theta_max)
+    theta = lo + (hi - lo) * q[:, :3]
+    model = setup.model
+    dtype = q.dtype
+    leaves = {f: jnp.full((n,), getattr(model, f), dtype) for f in model.__dataclass_fields__}
+    leaves.update(m=1.0 / theta[:, 0], beta_e=theta[:, 2] * model.Vt / 4.0)
+    plant = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model),
+                                         [leaves[f] for f in model.__dataclass_fields__])
+    w_lo, w_hi = box.band
+    dist = MultisineDisturbance(theta[:, 1], box.amplitude * q[:, 3:4], (w_lo + (w_hi - w_lo) * q[:, 4:5]),
+                                2 * jnp.pi * q[:, 5:6])
+    th0 = jnp.broadcast_to(theta_from_plant(model).astype(dtype), (n, 3))
+    return Cases(plant, dist, jnp.zeros((n, 4), dtype), th0, jnp.zeros(n, dtype), jax.random.split(jax.random.key(0), n))
+
+
+def _project(q: Array) -> Array:
+    return jnp.concatenate([jnp.clip(q[..., :5], 0.0, 1.0), jnp.mod(q[..., 5:], 1.0)], axis=-1)
+
+
+class WorstCase(NamedTuple):
+    """Result of :func:`worst_case_search` (NumPy).
+
+    q: (6,) unit-box point of the worst case found; theta (3,), amplitude,
+    omega, phase: its physical values; rms_e [m] and status there.
+    history: (n_iters + 1, n_starts) rms_e of every iterate.
+    random_rms: (n_random,) rms_e of uniform random samples at the same number
+    of simulations; random_worst their max; ratio = rms_e / random_worst.
+    n_simulations: simulations used by the search (each with its gradient).
+    search_s, random_s: wall times [s] (compile included).
+    """
+
+    q: np.ndarray
+    theta: np.ndarray
+    amplitude: float
+    omega: float
+    phase: float
+    rms_e: float
+    status: int
+    history: np.ndarray
+    random_rms: np.ndarray
+    random_worst: float
+    ratio: float
+    n_simulations: int
+    search_s: float
+    random_s: float
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {"rms_e": self.rms_e, "status": self.status, "theta": self.theta.tolist(),
+                "disturbance": {"amplitude": self.amplitude, "omega": self.omega, "phase": self.phase},
+                "random_worst_rms_e": self.random_worst, "ratio_to_random": self.ratio,
+                "n_simulations": self.n_simulations, "best_initial_rms_e": float(np.nanmax(self.history[0])),
+                "search_s": self.search_s, "random_s": self.random_s}
+
+
+def _objective_fns(st, init, dyn, box, setup):
+    def rms(q_one):
+        case = jax.tree_util.tree_map(lambda a: a[0], cases_from_unit(q_one[None], box, setup))
+        metrics, _ = _run(st, init, _case_dyn(st, dyn, case))
+        return metrics.rms_e, metrics.status
+
+    def value_and_grad(q_one):
+        eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
+        value, tangent, status = jax.vmap(lambda t: jax.jvp(rms, (q_one,), (t,), has_aux=True),
+                                          out_axes=(None, 0, None))(eye)
+        return value, status, tangent
+
+    return jax.jit(jax.vmap(rms)), jax.jit(jax.vmap(value_and_grad))
+
+
+def _stable(status):
+    return (np.asarray(status) & int(Status.DIVERGED)) == 0
+
+
+def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
+                      learning_rate: float = 0.05, gains=None, setup: Benchmark | None = None,
+                      scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
+                      box: SearchBox | None = None, progress: bool = False) -> WorstCase:
+    """Search the uncertainty box for the case of largest rms tracking error.
+
+    Args:
+      key: PRNG key (starts and the random baseline).
+      controller, gains, setup, scenario, t_final, t_settle: as in :func:`ehs_jax.run_batch`.
+      n_starts: random starts ascended at once.  n_iters: ascent steps.
+      learning_rate: Adam step in unit-box coordinates.
+      box: :class:`SearchBox` (default: Omega_theta and a tone amplitude that
+        keeps |d~| <= delta_d including the friction mismatch).
+    Returns:
+      :class:`WorstCase`.  A start that diverges counts as the worst case
+      (status DIVERGED); its gradient is not used.
+    """
+    for name, value in (("n_starts", n_starts), ("n_iters", n_iters)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    setup = default_benchmark() if setup is None else setup
+    box = _default_box(setup) if box is None else box
+    k_start, k_random = jax.random.split(key)
+    dtype = jnp.result_type(float)
+    q = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
+    st, init, dyn = prepare_batch(cases_from_unit(q, box, setup), controller, gains=gains, setup=setup,
+                                  scenario=scenario, t_final=t_final, t_settle=t_settle)
+    forward, value_and_grad = _objective_fns(st, init, dyn, box, setup)
+
+    opt = optax.adam(learning_rate)
+    opt_state = opt.init(q)
+    history, statuses, points = [], [], []
+    start = time.perf_counter()
+    bar = progress_bar(n_iters + 1, "worst-case search", progress)
+    for it in range(n_iters + 1):
+        value, status, grad = value_and_grad(q)
+        value, status = np.asarray(value), np.asarray(status)
+        history.append(value)
+        statuses.append(status)
+        points.append(np.asarray(q))
+        bar.set_postfix_str(f"max rms_e {np.nanmax(value) * 1e6:.1f} um")
+        bar.update(1)
+        if it == n_iters:
+            break
+        usable = jnp.isfinite(grad) & jnp.asarray(_stable(status))[:, None]
+        ascent = jnp.where(usable, -grad, 0.0)  # optax minimises; Adam is invariant to the scale
+        updates, opt_state = opt.update(ascent, opt_state, q)
+        q = _project(optax.apply_updates(q, updates))
+    bar.close()
+    search_s = time.perf_counter() - start
+
+    n_random = n_starts * (n_iters + 1)
+    start = time.perf_counter()
+    q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
+    random_rms, random_status = (np.asarray(a) for a in forward(q_random))
+    random_s = time.perf_counter() - start
+
+    hist, stat, pts = np.stack(history), np.stack(statuses), np.stack(points)
+    score = np.where(_stable(stat), hist, np.inf)  # a divergence is the worst case there is
+    i, j = np.unravel_index(np.argmax(np.nan_to_num(score, nan=-np.inf)), score.shape)
+    best_q = pts[i, j]
+    lo, hi = np.asarray(box.theta_min), np.asarray(box.theta_max)
+    random_score = np.where(_stable(random_status), random_rms, np.inf)
+    random_worst = float(np.max(random_score))
+    best = float(hist[i, j]) if np.isfinite(score[i, j]) else float("inf")
+    return WorstCase(q=best_q, theta=lo + (hi - lo) * best_q[:3], amplitude=float(box.amplitude * best_q[3]),
+                     omega=float(box.band[0] + (box.band[1] - box.band[0]) * best_q[4]),
+                     phase=float(2 * np.pi * best_q[5]), rms_e=best, status=int(stat[i, j]), history=hist,
+                     random_rms=random_rms, random_worst=random_worst,
+                     ratio=best / random_worst if random_worst > 0 else float("nan"),
+                     n_simulations=n_random, search_s=search_s, random_s=random_s)

@@ -1,0 +1,154 @@
+"""Batched robustness study: five controllers x two scenarios over N uncertainty cases.
+
+    python experiments/robustness.py [--cases 4096] [--t-final 2] [--out results/robustness]
+
+Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
+  matched    reduced valve, continuous control, bounded d~: the paper's assumptions;
+  realistic  full-order valve, Coulomb friction, |u| <= 30 mA, 2 kHz ZOH control,
+             1 um RMS position noise and 0.1 % of Ps RMS pressure noise.
+The same N cases (``ej.sample_cases``: theta over Omega_theta, mixed constant /
+sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
+each controller and scenario it also runs the worst-case search (projected
+gradient ascent, ``ej.worst_case_search``) and random sampling at the same
+number of simulations.  Writes OUT/robustness.json and OUT/*.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import ehs_jax as ej
+
+N_DEVICES = ej.use_host_devices()  # before JAX starts: shard the cases over every core
+ej.enable_x64()
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+
+CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
+LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "pid": "PID"}
+SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
+SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio")
+
+
+def _save_every(t_final: float, scenario: ej.Scenario, dt: float, points: int = 200) -> int:
+    step = scenario.control_dt or dt
+    n = int(round(t_final / step))
+    every = max(1, n // points)
+    while n % every:
+        every -= 1
+    return every
+
+
+def _table(name: str, rows: dict) -> None:
+    print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
+    print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
+          f"{'unstable':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
+    for c, r in rows.items():
+        rms, wc = r["rms_e"], r["worst_case"]
+        fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
+        print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {fmt(wc['rms_e']):>10} {wc['ratio_to_random']:9.2f}")
+
+
+def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
+    paths = []
+    fig = ej.plot_envelopes({LABELS[c]: r for c, r in results.items()})
+    fig.axes[0].set_title(f"{scenario}: |e| and u, p5-p95 over {cases.n} cases", fontsize=10)
+    fig.tight_layout()
+    paths.append(out / f"envelopes_{scenario}.png")
+    save_figure_atomic(fig, paths[-1], dpi=100)
+    fig = ej.plot_theta_envelopes(results["arc"], cases)
+    fig.axes[0].set_title(f"{scenario}: ARC estimates against the true parameters", fontsize=10)
+    fig.tight_layout()
+    paths.append(out / f"theta_{scenario}.png")
+    save_figure_atomic(fig, paths[-1], dpi=100)
+    fig = ej.plot_V4_bound({LABELS[c]: results[c] for c in ("arc", "drc")})
+    fig.axes[0].set_title(f"{scenario}: V4 against the Theorem 1 A bound", fontsize=10)
+    fig.tight_layout()
+    paths.append(out / f"V4_{scenario}.png")
+    save_figure_atomic(fig, paths[-1], dpi=100)
+    plt.close("all")
+    return paths
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", type=int, default=4096)
+    ap.add_argument("--t-final", type=float, default=2.0)
+    ap.add_argument("--t-settle", type=float, default=0.5, help="start of the error metrics [s]")
+    ap.add_argument("--out", type=Path, default=Path("results/robustness"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk", type=int, default=1024, help="cases per compiled call")
+    ap.add_argument("--search-starts", type=int, default=None, help="default: 8, or 4 below 1024 cases")
+    ap.add_argument("--search-iters", type=int, default=None, help="default: 5, or 3 below 1024 cases")
+    ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    args = ap.parse_args(argv)
+    if args.cases < 1:
+        ap.error("--cases must be >= 1")
+    big = args.cases >= 1024
+    starts = args.search_starts or (8 if big else 4)
+    iters = args.search_iters or (5 if big else 3)
+    t_settle = min(args.t_settle, args.t_final / 2)
+    setup = ej.default_benchmark()
+    key_cases, key_search = jax.random.split(jax.random.key(args.seed))
+    cases = ej.sample_cases(key_cases, args.cases, model=setup.model, bounds=setup.bounds)
+
+    t_start = time.perf_counter()
+    report = {"config": {
+        "cases": args.cases, "t_final": args.t_final, "t_settle": t_settle, "dt": setup.dt, "seed": args.seed,
+        "sample_cases": "ej.sample_cases(key, n): theta uniform over Omega_theta, d~ mixed constant/sinusoid/"
+                        "multisine in 2-20 rad/s with sum|a| < delta_d - Fc theta1max, x0 uniform +-(2 mm, "
+                        "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
+        "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
+        "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
+        "worst_case_search": {"starts": starts, "iterations": iters, "optimizer": "optax.adam(0.05)",
+                              "gradient": "forward mode, 6 tangents",
+                              "random_baseline": "same number of simulations, uniform over the same box"},
+        "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
+        "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1"},
+        "percentiles": "over stable cases; unstable counted separately",
+    }, "scenarios": {}}
+    figures = []
+    for s_name, scenario in SCENARIOS.items():
+        save_every = _save_every(args.t_final, scenario, setup.dt)
+        results, rows = {}, {}
+        for c in args.controllers:
+            res = ej.run_batch(cases, c, setup=setup, scenario=scenario, t_final=args.t_final, t_settle=t_settle,
+                               chunk_size=args.chunk, save_every=save_every, fields=("e", "u", "theta_hat", "V4"),
+                               progress=True)
+            wc = ej.worst_case_search(jax.random.fold_in(key_search, CONTROLLERS.index(c)), c, setup=setup,
+                                      scenario=scenario, t_final=args.t_final, t_settle=t_settle,
+                                      n_starts=starts, n_iters=iters, progress=True)
+            summary = res.summary()
+            rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
+                       "pressure_limit": summary["pressure_limit"], "worst_case": wc.as_dict(),
+                       "wall_s": res.wall_s}
+            results[c] = res
+        report["scenarios"][s_name] = {"controllers": rows, "save_every": save_every}
+        _table(s_name, rows)
+        if {"arc", "drc"} <= set(results):
+            figures += _figures(args.out, s_name, results, cases)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ej.plot_metric_cdf({LABELS[c]: r for c, r in results.items()}, ax=ax,
+                           title=f"{s_name}: rms tracking error after {t_settle:g} s, {args.cases} cases")
+        fig.tight_layout()
+        figures.append(args.out / f"cdf_{s_name}.png")
+        save_figure_atomic(fig, figures[-1], dpi=100)
+        plt.close(fig)
+        del results
+    report["wall_s"] = time.perf_counter() - t_start
+    write_json_atomic(args.out / "robustness.json", report)
+    print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,221 @@
+"""Batched robustness runs: case sampling, run_batch against single simulations, sharding, worst-case search."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ehs_jax as ej
+
+T_FINAL, T_SETTLE, SAVE = 0.02, 0.01, 10
+SETUP = ej.default_benchmark()
+
+
+def _cases(n=3, **kw):
+    return ej.sample_cases(jax.random.key(7), n, **kw)
+
+
+# ---------------------------------------------------------------- sampling
+
+def test_sample_cases_cover_the_uncertainty_set_and_keep_assumption_1(bounds):
+    cases = ej.sample_cases(jax.random.key(0), 400, bounds=bounds)
+    assert cases.n == 400 and cases.x0.shape == (400, 4) and cases.disturbance.amplitude.shape == (400, 8)
+    theta = np.asarray(cases.theta)
+    assert np.all(np.asarray(bounds.contains(theta)))
+    # the samples spread over the set, not a corner of it
+    span = (theta.max(0) - theta.min(0)) / (np.asarray(bounds.theta_max) - np.asarray(bounds.theta_min))
+    assert np.all(span > 0.9)
+    assert np.all(np.asarray(bounds.contains(np.asarray(cases.theta_hat0))))
+    # |d~| + friction mismatch Fc/m <= delta_d, case by case
+    gap = np.asarray(cases.plant.Fc / cases.plant.m)
+    assert np.all(np.asarray(cases.disturbance.bound) + gap <= float(bounds.delta_d) + 1e-12)
+    # the mixed draw has all three kinds
+    nonzero = np.sum(np.asarray(cases.disturbance.amplitude) != 0, axis=1)
+    assert set(np.unique(nonzero)) == {0, 1, 8}
+    # and a disturbance evaluates to d_n + d~ within the bound
+    d = jax.vmap(lambda dist: jax.vmap(lambda t: dist(t, None))(jnp.linspace(0, 2, 201)))(cases.disturbance)
+    assert np.all(np.abs(np.asarray(d) - np.asarray(cases.disturbance.offset)[:, None])
+                  <= np.asarray(cases.disturbance.bound)[:, None] + 1e-12)
+
+
+def test_sample_cases_options_and_determinism(model):
+    a, b = ej.sample_cases(jax.random.key(3), 5), ej.sample_cases(jax.random.key(3), 5)
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a)[:-1], jax.tree_util.tree_leaves(b)[:-1]))
+    const = ej.sample_cases(jax.random.key(1), 20, disturbance="constant", theta_hat0="nominal",
+                            x0_spread=(0.0, 0.0, 0.0, 0.0))
+    assert np.all(np.asarray(const.disturbance.amplitude) == 0) and np.all(np.asarray(const.x0) == 0)
+    np.testing.assert_allclose(const.theta_hat0, np.broadcast_to(ej.theta_from_plant(model), (20, 3)))
+    sine = ej.sample_cases(jax.random.key(1), 20, disturbance="sinusoid", spreads=ej.Spreads(b=0.2, Fc=0.5),
+                           drift=0.1)
+    amp = np.asarray(sine.disturbance.amplitude)
+    assert np.all(amp[:, 1:] == 0) and np.any(amp[:, 0] > 0)
+    assert np.all(np.abs(np.asarray(sine.plant.b) / 80.0 - 1) <= 0.2) and np.std(np.asarray(sine.plant.b)) > 0
+    assert np.all(np.abs(np.asarray(sine.beta_drift)) <= 0.1) and np.any(np.asarray(sine.beta_drift) != 0)
+
+
+def test_bad_input_is_refused_clearly():
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="positive int"):
+        ej.sample_cases(key, 0)
+    with pytest.raises(ValueError, match="disturbance must be one of"):
+        ej.sample_cases(key, 4, disturbance="white")
+    with pytest.raises(ValueError, match="band"):
+        ej.sample_cases(key, 4, band=(5.0, 2.0))
+    with pytest.raises(ValueError, match="theta_min must be < theta_max"):
+        ej.Bounds(theta_min=np.array([0.05, -10.0, 2e12]), theta_max=np.array([0.0125, 10.0, 8e12]))
+    with pytest.raises(ValueError, match="no room"):
+        ej.sample_cases(key, 4, bounds=ej.Bounds(delta_d=0.1))
+    cases = _cases(4)
+    with pytest.raises(ValueError, match="empty batch"):
+        ej.run_batch(cases.take(slice(0, 0)), "arc", t_final=T_FINAL)
+    bad = cases._replace(theta_hat0=cases.theta_hat0[:3])
+    with pytest.raises(ValueError, match="disagree"):
+        ej.run_batch(bad, "arc", t_final=T_FINAL)
+    with pytest.raises(ValueError, match="Cases"):
+        ej.run_batch({"plant": None}, "arc", t_final=T_FINAL)
+    with pytest.raises(ValueError, match="chunk_size"):
+        ej.run_batch(cases, "arc", t_final=T_FINAL, chunk_size=0)
+    with pytest.raises(ValueError, match="fields"):
+        ej.run_batch(cases, "arc", t_final=T_FINAL, save_every=SAVE, fields=("e", "nonsense"))
+
+
+# ---------------------------------------------------------------- run_batch
+
+@pytest.fixture(scope="module")
+def drift_cases():
+    return _cases(3, drift=0.2)
+
+
+@pytest.fixture(scope="module")
+def batch_result(drift_cases):
+    # chunk 2 over 3 cases: the last chunk is padded, and the padding must not leak
+    return ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE)
+
+
+def _single(case, **kw):
+    return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=T_FINAL, dt=SETUP.dt,
+                       theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
+                       beta_drift=case.beta_drift, t_settle=T_SETTLE, u_limit=0.03, **kw)
+
+
+def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases):
+    res = batch_result
+    assert res.n == 3 and res.trajectories.e.shape == (3, 1000 // SAVE + 1)
+    for i in range(3):
+        sol = _single(drift_cases.case(i), save_every=SAVE)
+        for name in ej.CaseMetrics._fields:
+            np.testing.assert_allclose(getattr(res.metrics, name)[i], getattr(sol.metrics, name), rtol=1e-12,
+                                       atol=1e-300, err_msg=name)
+        for name in ("x", "u", "e", "theta_hat", "V4"):
+            np.testing.assert_allclose(getattr(res.trajectories, name)[i], getattr(sol, name), rtol=1e-12,
+                                       atol=1e-300, err_msg=name)
+    np.testing.assert_allclose(res.trajectories.t, sol.t)
+
+
+def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_result, drift_cases):
+    sol = _single(drift_cases.case(1), save_every=1)  # every control update
+    t, e, u = np.asarray(sol.t), np.asarray(sol.e), np.asarray(sol.u)
+    late = t >= T_SETTLE - 1e-12
+    m = batch_result.metrics
+    np.testing.assert_allclose(m.rms_e[1], np.sqrt(np.mean(e[late] ** 2)), rtol=1e-10)
+    np.testing.assert_allclose(m.max_e[1], np.max(np.abs(e[late])), rtol=1e-12)
+    np.testing.assert_allclose(m.final_e[1], abs(e[-1]), rtol=1e-12)
+    np.testing.assert_allclose(m.max_u[1], np.max(np.abs(u)), rtol=1e-12)
+    np.testing.assert_allclose(m.sat_frac[1], np.mean(np.abs(u) >= 0.03), rtol=1e-12)
+    ratio = np.asarray(sol.V4)[1:] / np.asarray(sol.V4_bound)[1:]
+    np.testing.assert_allclose(m.max_V4_ratio[1], np.max(ratio), rtol=1e-10)
+    assert float(m.max_V4_ratio[1]) <= 1.0  # Theorem 1 A on a matched case
+
+
+def test_drift_changes_the_true_plant(drift_cases):
+    case = drift_cases.case(0)
+    still = _single(case._replace(beta_drift=jnp.asarray(0.0)), save_every=SAVE)
+    moved = _single(case, save_every=SAVE)
+    assert float(case.beta_drift) != 0.0
+    assert not np.allclose(np.asarray(still.x[:, 2]), np.asarray(moved.x[:, 2]), rtol=1e-9)
+
+
+def test_unstable_cases_are_counted_never_dropped(drift_cases):
+    # a tiny divergence threshold flags the cases whose transient error exceeds it
+    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE,
+                       divergence_threshold=5e-3)
+    flagged = (res.metrics.status & int(ej.Status.DIVERGED)) != 0
+    assert 0 < flagged.sum() < 3, res.metrics
+    s = res.summary()
+    assert s["unstable"] == int(flagged.sum()) and s["n"] == 3
+    stable_rms = np.asarray(res.metrics.rms_e)[~flagged]
+    assert s["rms_e"]["max"] == pytest.approx(float(stable_rms.max()))
+
+
+def test_plots_draw_from_batch_results(batch_result, drift_cases):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = {"ARC": batch_result}
+    for fig in (ej.plot_metric_cdf(results), ej.plot_envelopes(results),
+                ej.plot_theta_envelopes(batch_result, drift_cases), ej.plot_V4_bound(results)):
+        assert sum(len(a.lines) + len(a.collections) for a in fig.axes) > 0
+    plt.close("all")
+
+
+_SHARDED = textwrap.dedent("""
+    import json, os
+    import ehs_jax as ej
+    assert ej.use_host_devices(2) == 2
+    ej.enable_x64()
+    import jax, numpy as np
+    assert jax.local_device_count() == 2
+    cases = ej.sample_cases(jax.random.key(5), 5)
+    kw = dict(t_final=0.01, chunk_size=4, save_every=50, fields=("e",))
+    both = ej.run_batch(cases, "arc", **kw)
+    one = ej.run_batch(cases, "arc", devices=jax.local_devices()[:1], **kw)
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / (np.abs(np.asarray(b)) + 1e-300)))
+               for a, b in zip(both.metrics[:-1] + (both.trajectories.e,), one.metrics[:-1] + (one.trajectories.e,)))
+    print(json.dumps({"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}))
+""")
+
+
+def test_sharded_run_equals_unsharded_on_two_cpu_devices():
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["status_equal"] and result["diff"] <= 1e-13, result
+
+
+# ---------------------------------------------------------------- worst case
+
+def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
+    from ehs_jax import worst_case as wc_mod
+    from ehs_jax.batch import prepare_batch
+
+    box = wc_mod._default_box(SETUP)
+    q = jax.random.uniform(jax.random.key(2), (2, 6), dtype=jnp.float64)
+    st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
+                                  t_settle=T_SETTLE)
+    forward, value_and_grad = wc_mod._objective_fns(st, init, dyn, box, SETUP)
+    value, _, grad = value_and_grad(q)
+    np.testing.assert_allclose(value, forward(q)[0], rtol=1e-12)
+    for j in range(6):
+        h = 1e-5
+        dq = jnp.zeros(6).at[j].set(h)
+        fd = (forward(q + dq)[0] - forward(q - dq)[0]) / (2 * h)
+        np.testing.assert_allclose(grad[:, j], fd, rtol=2e-4, atol=1e-6 * float(jnp.max(jnp.abs(value))))
+
+    w = ej.worst_case_search(jax.random.key(4), "arc", setup=SETUP, t_final=T_FINAL, t_settle=T_SETTLE,
+                             n_starts=2, n_iters=3, learning_rate=0.05)
+    assert w.history.shape == (4, 2) and w.random_rms.shape == (8,) and w.n_simulations == 8
+    assert np.all(np.diff(w.history.max(axis=1)) > 0)  # each ascent step raised the worst start
+    assert w.rms_e == pytest.approx(float(w.history.max()))
+    assert np.all((w.q >= 0) & (w.q <= 1))
+    assert np.all(np.asarray(SETUP.bounds.contains(w.theta))) and 0 <= w.amplitude <= box.amplitude
+    assert w.ratio == pytest.approx(w.rms_e / w.random_worst)
+    json.dumps(w.as_dict(), allow_nan=False)
