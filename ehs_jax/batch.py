@@ -146,7 +146,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                   scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
                   t_settle: float | None = None, u_limit: float | None = None, save_every: int | None = None,
                   fields=None, init_trajectory: bool = True, divergence_threshold: float = 1.0,
-                  checkpoint: bool = False, check_dt: bool = True):
+                  checkpoint: bool = False, check_dt: bool = True, partials: str = "sparse"):
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
     The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
@@ -173,7 +173,9 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                              divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
                              t_settle=t_settle, u_limit=u_limit, check_dt=check_dt, **opts)
     keep = () if save_every is None else _trajectory_fields(fields)
-    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint)
+    if partials not in ("sparse", "dense"):
+        raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
+    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials)
     return st, init, dyn
 
 

@@ -68,7 +68,10 @@ class CaseMetrics(NamedTuple):
 
     rms_e, max_e: RMS and max of |e| = |x_L - x_Ld| over t >= t_settle [m].
     final_e: |e(t_final)| [m].  max_u: max |u| applied [A].
+    rms_u: RMS of u over the run [A] (control effort).
     sat_frac: fraction of control updates with |u| >= u_limit.
+    u_excess: RMS over the run of max(|u| - u_limit, 0) [A]: a differentiable
+      measure of how far u leaves the valve's range (tuning penalizes it).
     max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
       theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
     status: int32 :class:`Status` bits.  Metrics of a DIVERGED run describe it
@@ -79,7 +82,9 @@ class CaseMetrics(NamedTuple):
     max_e: Array
     final_e: Array
     max_u: Array
+    rms_u: Array
     sat_frac: Array
+    u_excess: Array
     max_V4_ratio: Array
     status: Array
 
@@ -322,7 +327,9 @@ class _Acc(NamedTuple):
     n_late: Array
     max_e: Array
     max_u: Array
+    sum_u2: Array
     n_sat: Array
+    sum_excess2: Array
     n_all: Array
     max_ratio: Array
     last_e: Array
@@ -340,14 +347,23 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
         ratio = jnp.where(positive, rec.V4 / jnp.where(positive, bound, 1.0), 0.0)
     return _Acc(acc.sum_e2 + jnp.where(late, rec.e ** 2, 0.0), acc.n_late + late.astype(abs_e.dtype),
                 jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
-                acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype), acc.n_all + 1.0,
+                acc.sum_u2 + rec.u ** 2, acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype),
+                acc.sum_excess2 + jnp.maximum(abs_u - dyn.u_limit, 0.0) ** 2, acc.n_all + 1.0,
                 jnp.maximum(acc.max_ratio, ratio), abs_e)
 
 
 def _metrics(acc: _Acc, status: Array, law: str) -> CaseMetrics:
     ratio = jnp.full_like(acc.max_ratio, jnp.nan) if law == "pid" else acc.max_ratio
-    return CaseMetrics(jnp.sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), acc.max_e, acc.last_e, acc.max_u,
-                       acc.n_sat / acc.n_all, ratio, status)
+    return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
+                       final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
+                       sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
+                       max_V4_ratio=ratio, status=status)
+
+
+def _safe_sqrt(x: Array) -> Array:
+    # sqrt with a zero (not infinite) derivative at 0: u_excess is 0 wherever u stays in range
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
 def _segment_length(n: int) -> int:

@@ -180,7 +180,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
             break
         usable = jnp.isfinite(grad) & jnp.asarray(_stable(status))[:, None]
         ascent = jnp.where(usable, -grad, 0.0)  # optax minimises; Adam is invariant to the scale
-        updates, opt_state = opt.update(ascent, opt_state, q)
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes Python floats and int32 counts
+            updates, opt_state = opt.update(ascent, opt_state, q)
         q = _project(optax.apply_updates(q, updates))
     bar.close()
     search_s = time.perf_counter() - start

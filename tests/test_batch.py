@@ -98,10 +98,10 @@ def batch_result(drift_cases):
     return ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE)
 
 
-def _single(case, **kw):
+def _single(case, u_limit=0.03, **kw):
     return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=T_FINAL, dt=SETUP.dt,
                        theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
-                       beta_drift=case.beta_drift, t_settle=T_SETTLE, u_limit=0.03, **kw)
+                       beta_drift=case.beta_drift, t_settle=T_SETTLE, u_limit=u_limit, **kw)
 
 
 def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases):
@@ -113,8 +113,13 @@ def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases
             np.testing.assert_allclose(getattr(res.metrics, name)[i], getattr(sol.metrics, name), rtol=1e-12,
                                        atol=1e-300, err_msg=name)
         for name in ("x", "u", "e", "theta_hat", "V4"):
-            np.testing.assert_allclose(getattr(res.trajectories, name)[i], getattr(sol, name), rtol=1e-12,
-                                       atol=1e-300, err_msg=name)
+            want = np.asarray(getattr(sol, name))
+            # V4(0) is round-off of an exact zero (trajectory initialization): compare
+            # on the field's own scale, one column (state component) at a time
+            scale = 1e-12 * np.max(np.abs(want), axis=0)
+            got = np.asarray(getattr(res.trajectories, name)[i])
+            err = np.max(np.abs(got - want) - 1e-12 * np.abs(want) - scale)
+            assert err <= 0, (name, i, err)
     np.testing.assert_allclose(res.trajectories.t, sol.t)
 
 
@@ -127,7 +132,15 @@ def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_res
     np.testing.assert_allclose(m.max_e[1], np.max(np.abs(e[late])), rtol=1e-12)
     np.testing.assert_allclose(m.final_e[1], abs(e[-1]), rtol=1e-12)
     np.testing.assert_allclose(m.max_u[1], np.max(np.abs(u)), rtol=1e-12)
-    np.testing.assert_allclose(m.sat_frac[1], np.mean(np.abs(u) >= 0.03), rtol=1e-12)
+    np.testing.assert_allclose(m.rms_u[1], np.sqrt(np.mean(u ** 2)), rtol=1e-10)
+    # a limit that u crosses part of the time (u_limit is traced: no recompilation)
+    limit = 0.5 * float(np.max(np.abs(u)))
+    low = _single(drift_cases.case(1), save_every=1, u_limit=limit).metrics
+    crossing = np.abs(u) >= limit
+    assert 0 < crossing.mean() < 1
+    np.testing.assert_allclose(low.sat_frac, crossing.mean(), rtol=1e-12)
+    np.testing.assert_allclose(low.u_excess, np.sqrt(np.mean(np.maximum(np.abs(u) - limit, 0) ** 2)), rtol=1e-10)
+    np.testing.assert_allclose(m.u_excess[1], np.sqrt(np.mean(np.maximum(np.abs(u) - 0.03, 0) ** 2)), atol=1e-15)
     ratio = np.asarray(sol.V4)[1:] / np.asarray(sol.V4_bound)[1:]
     np.testing.assert_allclose(m.max_V4_ratio[1], np.max(ratio), rtol=1e-10)
     assert float(m.max_V4_ratio[1]) <= 1.0  # Theorem 1 A on a matched case
@@ -199,8 +212,14 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
 
     box = wc_mod._default_box(SETUP)
     q = jax.random.uniform(jax.random.key(2), (2, 6), dtype=jnp.float64)
+    # Smooth (tanh) friction for the derivative check: with the Coulomb plant the
+    # discrete map jumps wherever an RK4 stage's velocity changes sign, and a
+    # central difference that straddles such a jump is not a derivative
+    # (measured: 24 % off at h = 1e-5 on one start, exact at 1e-6), while AD
+    # differentiates the piecewise-smooth map exactly.
+    smooth = ej.MATCHED._replace(plant_friction="tanh")
     st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
-                                  t_settle=T_SETTLE)
+                                  t_settle=T_SETTLE, scenario=smooth)
     forward, value_and_grad = wc_mod._objective_fns(st, init, dyn, box, SETUP)
     value, _, grad = value_and_grad(q)
     np.testing.assert_allclose(value, forward(q)[0], rtol=1e-12)
@@ -208,7 +227,7 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
         h = 1e-5
         dq = jnp.zeros(6).at[j].set(h)
         fd = (forward(q + dq)[0] - forward(q - dq)[0]) / (2 * h)
-        np.testing.assert_allclose(grad[:, j], fd, rtol=2e-4, atol=1e-6 * float(jnp.max(jnp.abs(value))))
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(value))))
 
     w = ej.worst_case_search(jax.random.key(4), "arc", setup=SETUP, t_final=T_FINAL, t_settle=T_SETTLE,
                              n_starts=2, n_iters=3, learning_rate=0.05)

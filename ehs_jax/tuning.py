@@ -1,0 +1,503 @@
+"""Gradient-based gain tuning against batches of uncertain plants.
+
+:func:`tune` runs optax gradient descent on the closed-loop loss of
+:class:`TuneLoss` over fresh mini-batches of uncertain cases (one batch per
+step, drawn from a key stream), with the gradient taken through the whole
+simulation by forward mode (``jvp`` over the ~15 tuning parameters) or by
+checkpointed reverse mode.
+
+Parameterization (:class:`GainSpace`): in SI the balanced ARC gains span some
+40 decades (w3 ~ 1e-16, gamma3 ~ 1e22), so each positive gain g is tuned as
+p = log(g / scale) around a scale of its own magnitude; a gain whose initial
+value may be 0 (k_I, the PID's k_d) is tuned linearly, g = scale * p, and
+projected onto p >= 0 after each step.
+
+Stiffness: gains that make the loop too stiff for dt diverge (design notes
+§3).  A step whose batch diverges or whose loss or gradient is not finite is
+rejected and retried from the last accepted point with half the step (a
+backtracking line search along the optimizer's update), so the tuned gains
+are always ones that ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._progress import progress_bar
+from .batch import MATCHED, Scenario, _case_dyn, prepare_batch
+from .benchmark import Benchmark, default_benchmark
+from .cases import Cases, sample_cases
+from .io import atomic_path, write_json_atomic
+from .params import ARCGains, PIDGains
+from .simulate import CaseMetrics, Status, _run, _with_fields
+
+__all__ = ["GainSpace", "gain_space", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
+           "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
+           "ARC_TUNABLE", "PID_TUNABLE"]
+
+Array = Any
+
+# (scale, log-parameterized?) per field; the scales are the design notes' balanced gains.
+ARC_TUNABLE = {
+    "kp": (20.0, True), "kI": (100.0, False), "k2": (50.0, True), "k3": (50.0, True), "k4": (50.0, True),
+    "w2": (1.0, True), "w3": (1e-16, True), "w4": (1e6, True),
+    "eps2": (10.0, True), "eps3": (1e17, True), "eps4": (1e-5, True), "gamma": ((1e-4, 1e2, 1e22), True),
+    # optional: not tuned unless named in gain_space(params=...)
+    "filter_pole": (40.0, True), "k2s": (50.0, True), "k3s": (50.0, True), "k4s": (50.0, True),
+}
+ARC_DEFAULT = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma")
+PID_TUNABLE = {"kp": (0.15, True), "ki": (1.0, True), "kd": (1e-3, False), "kff": (PIDGains().kff, True)}
+PID_DEFAULT = ("kp", "ki", "kd", "kff")
+
+TUNING = Scenario("tuning")
+"""The tuning benchmark's loop: reduced valve, Coulomb friction in the true
+plant, continuous control and no clipping, so that |u| <= u_max is a property
+of the gains (penalized in the loss, checked on held-out cases), not of a clip."""
+
+
+def tuning_cases(key: Array, n: int, *, amplitude: float = 1.4, band=(2.0, 20.0), **kw) -> Cases:
+    """The tuning benchmark's cases: theta uniform over Omega_theta, d = d_n + a sin(w t + phi).
+
+    a uniform in [0, amplitude) [m/s^2], w uniform in ``band`` [rad/s], phi
+    uniform; the plant starts at rest with theta_hat(0) the model's.  Other
+    keywords go to :func:`~ehs_jax.sample_cases`.
+    """
+    kw = {"x0_spread": (0.0, 0.0, 0.0, 0.0), "theta_hat0": "nominal", **kw}
+    return sample_cases(key, n, disturbance="sinusoid", n_tones=1, amplitude=amplitude, band=band, **kw)
+
+
+# ------------------------------------------------------------------ parameters
+
+@dataclasses.dataclass(frozen=True)
+class GainSpace:
+    """Which gains are tuned and how; static (hashable) configuration.
+
+    kind: "arc" (:class:`ARCGains`) or "pid" (:class:`PIDGains`).
+    specs: ((name, scale, log), ...): gain = scale * exp(p) when log, else
+      scale * p with p >= 0.  Gains not named are frozen at their base values.
+    """
+
+    kind: str
+    specs: tuple
+
+    @property
+    def names(self) -> tuple:
+        return tuple(name for name, _, _ in self.specs)
+
+    def encode(self, gains) -> dict:
+        """Unconstrained parameters {name: array} of ``gains``.  Raises ValueError for p = log(0)."""
+        p = {}
+        for name, scale, log in self.specs:
+            value = jnp.asarray(getattr(gains, name), jnp.result_type(float)) / jnp.asarray(scale)
+            if log and not bool(jnp.all(value > 0)):
+                raise ValueError(f"{name} = {getattr(gains, name)!r} is log-parameterized and must be > 0; "
+                                 f"tune it linearly or start it above 0")
+            p[name] = jnp.log(value) if log else value
+        return p
+
+    def decode(self, p: dict, base):
+        """``base`` with the tuned fields replaced by those of p (traceable, no validation)."""
+        changes = {name: (jnp.exp(p[name]) if log else p[name]) * jnp.asarray(scale)
+                   for name, scale, log in self.specs}
+        return _with_fields(base, **changes)
+
+    def project(self, p: dict) -> dict:
+        """Linear parameters clipped to p >= 0 (the gains they encode are nonnegative)."""
+        return {name: (p[name] if log else jnp.maximum(p[name], 0.0)) for name, _, log in self.specs}
+
+
+def gain_space(controller: str = "arc", *, params=None, freeze=(), scales: dict | None = None) -> GainSpace:
+    """The tuning space of the ARC family ("arc") or of the PID baseline ("pid").
+
+    params: the gains to tune (default: ARC's kp, kI, k2-k4, w2-w4, eps2-eps4
+      and gamma; PID's kp, ki, kd, kff); ``filter_pole`` and the practical
+      robust gains k2s-k4s may be added for ARC.
+    freeze: names removed from ``params``.
+    scales: {name: scale} overriding the default scale (the magnitude around
+      which a gain is tuned).
+    """
+    kind = "pid" if controller == "pid" else "arc"
+    table, default = (PID_TUNABLE, PID_DEFAULT) if kind == "pid" else (ARC_TUNABLE, ARC_DEFAULT)
+    names = tuple(default if params is None else params)
+    for name in (*names, *freeze, *(scales or {})):
+        if name not in table:
+            raise ValueError(f"{name!r} is not a tunable {kind.upper()} gain; choose from {sorted(table)}")
+    names = tuple(n for n in names if n not in set(freeze))
+    if not names:
+        raise ValueError("nothing to tune: every parameter is frozen")
+    scales = scales or {}
+    specs = tuple((n, _hashable(scales.get(n, table[n][0])), table[n][1]) for n in names)
+    return GainSpace(kind, specs)
+
+
+def _hashable(scale):
+    return tuple(float(s) for s in np.ravel(scale)) if np.ndim(scale) else float(scale)
+
+
+# ------------------------------------------------------------------ loss
+
+class TuneLoss(NamedTuple):
+    """The tuning loss over a batch of cases, in micrometres of tracking error.
+
+    loss = R(rms_e) / e_scale + e_scale-free penalties, with
+      reduction R: "mean", "cvar" (mean of the worst 1 - alpha fraction of
+        cases) or "max" over the batch of rms_e after t_settle;
+      effort * mean(rms_u / u_limit);
+      saturation * mean(u_excess / u_limit), u_excess the RMS of
+        max(|u| - u_limit, 0) (zero while u stays in range);
+      bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
+        ultimate bound on V4, tightened along with the measured error (ARC only).
+    The optimizer descends log(loss), so its gradients are scale-free.
+    """
+
+    reduction: str = "mean"
+    alpha: float = 0.9
+    effort: float = 0.0
+    saturation: float = 1e3
+    bound: float = 0.0
+    e_scale: float = 1e-6
+
+    def validate(self, kind: str) -> None:
+        if self.reduction not in ("mean", "cvar", "max"):
+            raise ValueError(f"TuneLoss.reduction must be 'mean', 'cvar' or 'max', got {self.reduction!r}")
+        if not 0 <= self.alpha < 1:
+            raise ValueError(f"TuneLoss.alpha must be in [0, 1), got {self.alpha!r}")
+        for name in ("effort", "saturation", "bound"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TuneLoss.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.e_scale <= 0:
+            raise ValueError(f"TuneLoss.e_scale must be > 0, got {self.e_scale!r}")
+        if self.bound and kind == "pid":
+            raise ValueError("TuneLoss.bound applies to the ARC family only (PID has no Theorem 1 bound)")
+
+    def reduce(self, rms_e: Array) -> Array:
+        """R(rms_e) over the case axis."""
+        if self.reduction == "mean":
+            return jnp.mean(rms_e)
+        if self.reduction == "max":
+            return jnp.max(rms_e)
+        k = max(1, int(np.ceil((1 - self.alpha) * rms_e.shape[0])))
+        return jnp.mean(jax.lax.top_k(rms_e, k)[0])
+
+    def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
+        """{name: scalar} of the loss's parts; "total" is their sum."""
+        out = {"error": self.reduce(m.rms_e) / self.e_scale}
+        if self.effort:
+            out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
+        if self.saturation:
+            out["saturation"] = self.saturation * jnp.mean(m.u_excess) / u_limit
+        if self.bound:
+            ratio = (gains.eps_V / gains.lambda_V) / (gains0.eps_V / gains0.lambda_V)
+            out["bound"] = self.bound * jnp.log(ratio)
+        out["total"] = sum(out.values())
+        return out
+
+
+# ------------------------------------------------------------------ gains I/O
+
+def gains_to_dict(gains) -> dict:
+    """{field: float (gamma: list of 3)} of :class:`ARCGains` or :class:`PIDGains`."""
+    out = {}
+    for f in dataclasses.fields(gains):
+        value = np.asarray(getattr(gains, f.name), dtype=float)
+        out[f.name] = value.tolist() if value.ndim else float(value)
+    return out
+
+
+def gains_from_dict(data: dict):
+    """:class:`ARCGains` or :class:`PIDGains` (told apart by their keys) from :func:`gains_to_dict`'s mapping."""
+    arc = {f.name for f in dataclasses.fields(ARCGains)}
+    pid = {f.name for f in dataclasses.fields(PIDGains)}
+    keys = set(data)
+    if keys and keys <= pid and keys - arc:
+        cls = PIDGains
+    elif keys and keys <= arc:
+        cls = ARCGains
+    else:
+        raise ValueError(f"not a mapping of ARCGains or PIDGains fields: {sorted(keys)}")
+    return cls(**{k: (np.asarray(v, float) if isinstance(v, list) else float(v)) for k, v in data.items()})
+
+
+def save_gains(path, gains) -> None:
+    """Write gains as JSON (atomically); :func:`load_gains` reads them back."""
+    write_json_atomic(Path(path), {"type": type(gains).__name__, "gains": gains_to_dict(gains)})
+
+
+def load_gains(path):
+    """:class:`ARCGains` / :class:`PIDGains` from :func:`save_gains`' file or a tune.json gains mapping."""
+    data = json.loads(Path(path).read_text())
+    return gains_from_dict(data["gains"] if "type" in data else data)
+
+
+def heldout_summary(metrics: CaseMetrics) -> dict:
+    """mean_rms_e, p95_rms_e, max_rms_e [m] over stable cases, max_u [A] over all, n_unstable, n."""
+    status = np.asarray(metrics.status)
+    stable = (status & int(Status.DIVERGED)) == 0
+    rms_e = np.asarray(metrics.rms_e)[stable]
+    finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
+    return {"mean_rms_e": finite(np.mean(rms_e)) if rms_e.size else None,
+            "p95_rms_e": finite(np.percentile(rms_e, 95)) if rms_e.size else None,
+            "max_rms_e": finite(np.max(rms_e)) if rms_e.size else None,
+            "max_u": finite(np.nanmax(np.asarray(metrics.max_u))),
+            "n_unstable": int(np.sum(~stable)), "n": int(status.size)}
+
+
+# ------------------------------------------------------------------ the tuner
+
+class TuneResult(NamedTuple):
+    """Result of :func:`tune` (NumPy on the host).
+
+    gains: the tuned gains (the last accepted point; never NaN).
+    initial_gains: the starting gains.  params: {name: array} unconstrained.
+    loss: (n_steps,) loss [um] of each step's batch at its trial point (NaN
+      where the trial was rejected).  terms: {name: (n_steps,)} its parts.
+    accepted: (n_steps,) bool.  n_rejected: rejected trials.
+    grad_norm: (n_steps,) global norm of the gradient of log(loss).
+    step_scale: (n_steps,) backtracking factor of each trial.
+    gradient: "forward" or "reverse".  wall_s: time of the steps run by this
+    call (compile included).  space: the :class:`GainSpace`.
+    """
+
+    gains: Any
+    initial_gains: Any
+    params: dict
+    loss: np.ndarray
+    terms: dict
+    accepted: np.ndarray
+    n_rejected: int
+    grad_norm: np.ndarray
+    step_scale: np.ndarray
+    gradient: str
+    wall_s: float
+    space: GainSpace
+
+
+class _State(NamedTuple):
+    """Everything a resumed run needs: the last accepted point and the pending update."""
+
+    step: int
+    p: dict
+    opt_state: Any
+    update: dict
+    scale: float
+    backtracks: int
+    log: dict  # {loss, accepted, grad_norm, step_scale, term_*: list}
+
+
+def _objective(st, init, dyn, space: GainSpace, base, loss: TuneLoss, u_limit: float):
+    """log(loss)(flat p, cases) -> (value, aux) and the unravel function."""
+    gains0 = base
+
+    def fn(p: dict, cases: Cases):
+        gains = space.decode(p, base)
+        d = dyn._replace(gains=gains)
+        metrics = jax.vmap(lambda c: _run(st, init, _case_dyn(st, d, c))[0])(cases)
+        terms = loss.terms(metrics, gains, gains0, u_limit)
+        status = jnp.bitwise_or.reduce(metrics.status)
+        return jnp.log(terms["total"]), (terms, status)
+
+    return fn
+
+
+def _gradient_fn(fn: Callable, p0: dict, gradient: str):
+    """jit (flat p, cases) -> (log loss, flat grad, (terms, status))."""
+    flat0, unravel = ravel_pytree(p0)
+
+    def flat_fn(flat, cases):
+        return fn(unravel(flat), cases)
+
+    if gradient == "reverse":
+        def value_and_grad(flat, cases):
+            (value, aux), grad = jax.value_and_grad(flat_fn, has_aux=True)(flat, cases)
+            return value, grad, aux
+    else:
+        def value_and_grad(flat, cases):
+            eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
+            value, grad, aux = jax.vmap(lambda t: jax.jvp(lambda f: flat_fn(f, cases), (flat,), (t,), has_aux=True),
+                                        out_axes=(None, 0, None))(eye)
+            return value, grad, aux
+
+    return jax.jit(value_and_grad), flat0, unravel
+
+
+def _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt, scenario,
+            gains0) -> dict:
+    """What a checkpoint must match to be resumed."""
+    return {"controller": controller if isinstance(controller, str) else repr(controller),
+            "space": [list(s) if not isinstance(s, tuple) else [s[0], s[1], s[2]] for s in space.specs],
+            "loss": loss._asdict(), "batch_size": batch_size, "learning_rate": learning_rate,
+            "clip_norm": clip_norm, "gradient": gradient, "t_final": t_final, "dt": dt,
+            "scenario": scenario._asdict(), "initial_gains": gains_to_dict(gains0),
+            "key": np.asarray(jax.random.key_data(key)).tolist()}
+
+
+def _save_checkpoint(path: Path, state: _State, config: dict) -> None:
+    leaves = jax.tree_util.tree_leaves((state.p, state.opt_state, state.update))
+    arrays = {f"leaf_{i}": np.asarray(a) for i, a in enumerate(leaves)}
+    meta = {"config": config, "step": state.step, "scale": state.scale, "backtracks": state.backtracks,
+            "log": state.log}
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, meta=np.asarray(json.dumps(meta)), **arrays)
+
+
+def _load_checkpoint(path: Path, template: _State, config: dict) -> _State:
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(len(data.files) - 1)]
+    if meta["config"] != json.loads(json.dumps(config)):
+        raise ValueError(f"checkpoint {path} was written by a different tuning configuration; "
+                         f"remove it or pass resume=False")
+    treedef = jax.tree_util.tree_structure((template.p, template.opt_state, template.update))
+    p, opt_state, update = jax.tree_util.tree_unflatten(treedef, leaves)
+    return _State(meta["step"], p, opt_state, update, meta["scale"], meta["backtracks"], meta["log"])
+
+
+def _check(n_steps, batch_size, gradient, checkpoint_every):
+    for name, value in (("n_steps", n_steps), ("batch_size", batch_size), ("checkpoint_every", checkpoint_every)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if gradient not in ("forward", "reverse"):
+        raise ValueError(f"gradient must be 'forward' or 'reverse', got {gradient!r}")
+
+
+def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | None = None,
+         scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
+         sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
+         loss: TuneLoss = TuneLoss(), learning_rate: float = 0.1, clip_norm: float = 1.0,
+         optimizer: optax.GradientTransformation | None = None, gradient: str = "forward",
+         max_backtracks: int = 6, t_final: float | None = None, dt: float | None = None,
+         t_settle: float | None = None, u_limit: float = 0.03, devices=None,
+         checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
+         progress: bool = True) -> TuneResult:
+    """Tune controller gains by gradient descent on a batch loss over uncertain plants.
+
+    Args:
+      key: PRNG key of the training stream; step s trains on
+        ``sampler(fold_in(key, s), batch_size)``.  Validate on cases drawn from
+        a different key.
+      controller: "arc" (or another name of the ARC family, e.g. "drc") or "pid".
+      gains: starting gains (default the setup's: the design notes' balanced
+        ARC gains, or :class:`PIDGains`).
+      setup, scenario, t_final, dt, t_settle: the simulated loop, as in
+        :func:`~ehs_jax.run_batch` (default the tuning benchmark: 2 s at
+        dt = 2e-5 s, errors after 1 s, :data:`TUNING`).
+      n_steps: gradient evaluations (accepted or rejected).
+      sampler: (key, n) -> :class:`~ehs_jax.Cases`; default :func:`tuning_cases`.
+      space: :class:`GainSpace` (default :func:`gain_space` of the controller).
+      loss: :class:`TuneLoss`.  u_limit: the valve's current range [A].
+      learning_rate, clip_norm: of the default optimizer,
+        ``optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))``
+        on the gradient of log(loss); or pass ``optimizer``.
+      gradient: "forward" (jvp over the parameters; the default, faster at
+        this parameter count: see experiments/benchmark) or "reverse"
+        (checkpointed scan, memory bounded in the horizon).
+      max_backtracks: consecutive halvings of a rejected step before the
+        update is dropped and the accepted point is re-evaluated on a new batch.
+      devices: the batch is sharded over these (default all local devices
+        that divide batch_size).
+      checkpoint_path: an .npz file written atomically every
+        ``checkpoint_every`` steps and at the end; with ``resume=True`` a run
+        continues from it exactly (same batches, same optimizer state).
+      progress: show a progress bar with the loss.
+    Returns:
+      :class:`TuneResult`.
+    Raises:
+      ValueError: for a bad option or a checkpoint of another configuration.
+    """
+    _check(n_steps, batch_size, gradient, checkpoint_every)
+    setup = default_benchmark() if setup is None else setup
+    space = gain_space(controller) if space is None else space
+    if (space.kind == "pid") != (controller == "pid"):
+        raise ValueError(f"space is for {space.kind!r} gains but controller is {controller!r}")
+    loss.validate(space.kind)
+    base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
+    t_final = setup.t_final if t_final is None else t_final
+    dt = setup.dt if dt is None else dt
+
+    probe = sampler(jax.random.fold_in(key, 0), batch_size)
+    # reverse mode: the dense partials compile 4x faster and run faster transposed (measured)
+    st, init, dyn = prepare_batch(probe, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
+                                  dt=dt, t_settle=t_settle, u_limit=u_limit, checkpoint=gradient == "reverse",
+                                  check_dt=False, partials="dense" if gradient == "reverse" else "sparse")
+    p0 = space.encode(base)
+    value_and_grad, flat0, unravel = _gradient_fn(_objective(st, init, dyn, space, base, loss, u_limit), p0, gradient)
+    opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
+
+    devices = [d for d in (jax.local_devices() if devices is None else devices)]
+    while batch_size % len(devices):
+        devices = devices[:-1]
+    shard = NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases"))
+
+    config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
+                     scenario, base)
+    state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
+                   {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
+    path = None if checkpoint_path is None else Path(checkpoint_path)
+    if resume and path is not None and path.exists():
+        state = _load_checkpoint(path, state, config)
+
+    start = time.perf_counter()
+    bar = progress_bar(n_steps, f"tune {controller}", progress)
+    bar.update(min(state.step, n_steps))
+    while state.step < n_steps:
+        state = _tune_step(state, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
+                           max_backtracks)
+        last = state.log["loss"][-1]
+        bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
+        bar.update(1)
+        if path is not None and (state.step % checkpoint_every == 0 or state.step == n_steps):
+            _save_checkpoint(path, state, config)
+    bar.close()
+    wall = time.perf_counter() - start
+
+    p = unravel(state.p)
+    log = state.log
+    as_array = lambda xs: np.array([np.nan if x is None else x for x in xs], dtype=float)  # noqa: E731
+    return TuneResult(gains=jax.device_get(space.decode(p, base)), initial_gains=base,
+                      params={k: np.asarray(v) for k, v in p.items()}, loss=as_array(log["loss"]),
+                      terms={k: as_array(v) for k, v in log["terms"].items()},
+                      accepted=np.asarray(log["accepted"], dtype=bool),
+                      n_rejected=int(np.sum(~np.asarray(log["accepted"], dtype=bool))),
+                      grad_norm=as_array(log["grad_norm"]), step_scale=as_array(log["step_scale"]),
+                      gradient=gradient, wall_s=wall, space=space)
+
+
+def _project_flat(flat, space: GainSpace, unravel):
+    return ravel_pytree(space.project(unravel(flat)))[0]
+
+
+def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
+               max_backtracks) -> _State:
+    """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack."""
+    trial = _project_flat(state.p + state.scale * state.update, space, unravel)
+    cases = jax.device_put(sampler(jax.random.fold_in(key, state.step), batch_size), shard)
+    value, grad, (terms, status) = jax.device_get(value_and_grad(trial, cases))
+    ok = (np.isfinite(value) and bool(np.all(np.isfinite(grad)))
+          and (int(status) & int(Status.DIVERGED)) == 0)
+    log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()}) for k, v in state.log.items()}
+    log["accepted"].append(bool(ok))
+    log["step_scale"].append(float(state.scale))
+    log["grad_norm"].append(float(np.linalg.norm(grad)) if ok else None)
+    log["loss"].append(float(np.exp(value)) if ok else None)
+    for name, v in terms.items():
+        if name != "total":
+            log["terms"].setdefault(name, [None] * (len(log["loss"]) - 1)).append(float(v) if ok else None)
+    if ok:
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes Python floats and int32 counts
+            update, opt_state = opt.update(jnp.asarray(grad), state.opt_state, trial)
+        return _State(state.step + 1, trial, opt_state, update, 1.0, 0, log)
+    if state.backtracks + 1 >= max_backtracks:  # give up this direction: re-evaluate the accepted point
+        return _State(state.step + 1, state.p, state.opt_state, jnp.zeros_like(state.update), 1.0, 0, log)
+    return _State(state.step + 1, state.p, state.opt_state, state.update, 0.5 * state.scale,
+                  state.backtracks + 1, log)
