@@ -22,6 +22,7 @@ are always ones that ran.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -96,15 +97,19 @@ class GainSpace:
         return tuple(name for name, _, _ in self.specs)
 
     def encode(self, gains) -> dict:
-        """Unconstrained parameters {name: array} of ``gains``.  Raises ValueError for p = log(0)."""
+        """Unconstrained parameters {name: array} of ``gains`` (traceable; see :meth:`check`)."""
         p = {}
         for name, scale, log in self.specs:
             value = jnp.asarray(getattr(gains, name), jnp.result_type(float)) / jnp.asarray(scale)
-            if log and not bool(jnp.all(value > 0)):
-                raise ValueError(f"{name} = {getattr(gains, name)!r} is log-parameterized and must be > 0; "
-                                 f"tune it linearly or start it above 0")
             p[name] = jnp.log(value) if log else value
         return p
+
+    def check(self, gains) -> None:
+        """Raise ValueError if a log-parameterized gain of ``gains`` is not > 0."""
+        for name, _, log in self.specs:
+            if log and not np.all(np.asarray(getattr(gains, name)) > 0):
+                raise ValueError(f"{name} = {getattr(gains, name)!r} is log-parameterized and must be > 0; "
+                                 f"tune it linearly (scales/params of gain_space) or start it above 0")
 
     def decode(self, p: dict, base):
         """``base`` with the tuned fields replaced by those of p (traceable, no validation)."""
@@ -295,40 +300,30 @@ class _State(NamedTuple):
     log: dict  # {loss, accepted, grad_norm, step_scale, term_*: list}
 
 
-def _objective(st, init, dyn, space: GainSpace, base, loss: TuneLoss, u_limit: float):
-    """log(loss)(flat p, cases) -> (value, aux) and the unravel function."""
-    gains0 = base
-
-    def fn(p: dict, cases: Cases):
-        gains = space.decode(p, base)
-        d = dyn._replace(gains=gains)
-        metrics = jax.vmap(lambda c: _run(st, init, _case_dyn(st, d, c))[0])(cases)
-        terms = loss.terms(metrics, gains, gains0, u_limit)
-        status = jnp.bitwise_or.reduce(metrics.status)
-        return jnp.log(terms["total"]), (terms, status)
-
-    return fn
+def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases: Cases):
+    """log(loss) at flat parameters over a batch, and (terms, OR of the cases' status bits)."""
+    _, unravel = ravel_pytree(space.encode(base))
+    gains = space.decode(unravel(flat), base)
+    d = dyn._replace(gains=gains)
+    metrics = jax.vmap(lambda c: _run(st, init, _case_dyn(st, d, c))[0])(cases)
+    terms = loss.terms(metrics, gains, base, dyn.u_limit)
+    status = jax.lax.reduce(metrics.status, np.int32(0), jax.lax.bitwise_or, (0,))
+    return jnp.log(terms["total"]), (terms, status)
 
 
-def _gradient_fn(fn: Callable, p0: dict, gradient: str):
-    """jit (flat p, cases) -> (log loss, flat grad, (terms, status))."""
-    flat0, unravel = ravel_pytree(p0)
-
-    def flat_fn(flat, cases):
-        return fn(unravel(flat), cases)
-
+def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases):
+    """(log loss, d log loss / d flat, (terms, status)) by forward or reverse mode."""
+    fn = lambda f: _loss_fn(st, init, space, loss, dyn, base, f, cases)  # noqa: E731
     if gradient == "reverse":
-        def value_and_grad(flat, cases):
-            (value, aux), grad = jax.value_and_grad(flat_fn, has_aux=True)(flat, cases)
-            return value, grad, aux
-    else:
-        def value_and_grad(flat, cases):
-            eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
-            value, grad, aux = jax.vmap(lambda t: jax.jvp(lambda f: flat_fn(f, cases), (flat,), (t,), has_aux=True),
-                                        out_axes=(None, 0, None))(eye)
-            return value, grad, aux
+        (value, aux), grad = jax.value_and_grad(fn, has_aux=True)(flat)
+        return value, grad, aux
+    eye = jnp.eye(flat.shape[0], dtype=flat.dtype)
+    # one jvp per parameter direction, batched: the forward-mode gradient
+    return jax.vmap(lambda t: jax.jvp(fn, (flat,), (t,), has_aux=True), out_axes=(None, 0, None))(eye)
 
-    return jax.jit(value_and_grad), flat0, unravel
+
+# static: the loop, the space, the loss and the mode; a second tune() with the same ones reuses the compilation
+_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4))
 
 
 def _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt, scenario,
@@ -430,8 +425,9 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     st, init, dyn = prepare_batch(probe, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
                                   dt=dt, t_settle=t_settle, u_limit=u_limit, checkpoint=gradient == "reverse",
                                   check_dt=False, partials="dense" if gradient == "reverse" else "sparse")
-    p0 = space.encode(base)
-    value_and_grad, flat0, unravel = _gradient_fn(_objective(st, init, dyn, space, base, loss, u_limit), p0, gradient)
+    space.check(base)
+    flat0, unravel = ravel_pytree(space.encode(base))
+    value_and_grad = functools.partial(_value_and_grad, st, init, space, loss, gradient, dyn, base)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
 
     devices = [d for d in (jax.local_devices() if devices is None else devices)]

@@ -1,0 +1,162 @@
+"""Gradient-based gain tuning on the tuning benchmark, validated on held-out cases.
+
+    python experiments/tune.py [--cases 64] [--heldout 1024] [--steps N] [--out results/tune]
+
+The benchmark (fixed so that runs compare): the design notes' plant and
+uncertainty set with Coulomb friction in the true plant; d = d_n + a sin(w t +
+phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
+0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
+|u| <= 30 mA (penalized in the loss and checked on the held-out cases; the
+loop is not clipped, so a held-out max |u| <= u_max is the gains' own doing).
+
+ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
+both are tuned with the same loss, optimizer, training batches and number of
+steps.  Every training step draws a fresh batch of --cases cases from the
+training key stream; the held-out batch comes from a disjoint key.  The tuned
+ARC gains are re-validated at dt/2 on a subset of the held-out cases, so that
+tuning cannot exploit the integrator.  Writes OUT/tune.json, OUT/tune.png and
+OUT/{arc,pid}_gains.json (loadable with ej.load_gains); a checkpoint per
+controller lets --resume continue an interrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import ehs_jax as ej
+
+N_DEVICES = ej.use_host_devices()  # before JAX starts: shard the cases over every core
+ej.enable_x64()
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+import numpy as np  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+
+U_MAX = 0.03
+
+
+def _evaluate(cases, controller, gains, dt=None, label=""):
+    res = ej.run_batch(cases, controller, gains=gains, scenario=ej.TUNING, u_limit=U_MAX, dt=dt, progress=True)
+    summary = ej.heldout_summary(res.metrics)
+    summary["wall_s"] = res.wall_s
+    print(f"  {label:<28} mean rms_e {summary['mean_rms_e'] * 1e6:9.2f} um  p95 {summary['p95_rms_e'] * 1e6:9.2f} um"
+          f"  max|u| {summary['max_u'] * 1e3:6.2f} mA  unstable {summary['n_unstable']}/{summary['n']}")
+    return summary, np.asarray(res.metrics.rms_e)
+
+
+def _tune_one(controller, args, key, out: Path):
+    return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
+                   gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha),
+                   checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
+                   resume=args.resume, progress=True)
+
+
+def _history(res: ej.TuneResult) -> dict:
+    as_list = lambda a: [None if not np.isfinite(x) else float(x) for x in a]  # noqa: E731
+    return {"loss_um": as_list(res.loss), "accepted": res.accepted.tolist(), "n_rejected": res.n_rejected,
+            "grad_norm": as_list(res.grad_norm), "terms": {k: as_list(v) for k, v in res.terms.items()},
+            "wall_s": res.wall_s, "s_per_step": res.wall_s / max(len(res.loss), 1)}
+
+
+def _figure(runs: dict, rms: dict, path: Path) -> None:
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for name, res in runs.items():
+        steps = np.arange(len(res.loss))
+        ax[0].semilogy(steps, res.loss, "o-", ms=3, label=f"{name} (rejected {res.n_rejected})")
+    ax[0].set_xlabel("training step (fresh batch each)")
+    ax[0].set_ylabel("training loss [um]")
+    ax[0].set_title("loss: mean rms e over [1, 2] s + saturation penalty")
+    ax[0].legend()
+    for (name, when), values in rms.items():
+        v = np.sort(values[np.isfinite(values)]) * 1e6
+        ax[1].semilogx(v, np.arange(1, v.size + 1) / v.size, "-" if when == "after" else "--",
+                       label=f"{name} {when}")
+    ax[1].set_xlabel("held-out rms e over [1, 2] s [um]")
+    ax[1].set_ylabel("fraction of cases")
+    ax[1].set_title("held-out cases, before and after tuning")
+    ax[1].legend()
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", type=int, default=64, help="cases per training step")
+    ap.add_argument("--heldout", type=int, default=1024, help="held-out validation cases")
+    ap.add_argument("--steps", type=int, default=12, help="training steps per controller")
+    ap.add_argument("--out", type=Path, default=Path("results/tune"))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=0.25, help="Adam step in log-gain units")
+    ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
+    ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
+    ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
+    ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
+    ap.add_argument("--checkpoint-every", type=int, default=2)
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/*_checkpoint.npz")
+    args = ap.parse_args()
+    start = time.perf_counter()
+    k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
+    heldout = ej.tuning_cases(k_heldout, args.heldout)
+    half = heldout.take(np.arange(min(args.half_dt_cases, args.heldout)))
+    setup = ej.default_benchmark()
+    initial = {"arc": setup.gains, "pid": setup.pid_gains}
+    report, runs, rms = {}, {}, {}
+    for controller in ("arc", "pid"):
+        print(f"\n{controller.upper()}: held-out before")
+        before, rms[(controller.upper(), "before")] = _evaluate(heldout, controller, initial[controller], label="initial")
+        res = _tune_one(controller, args, k_train, args.out)
+        runs[controller.upper()] = res
+        print(f"{controller.upper()}: held-out after ({res.n_rejected} rejected steps, {res.wall_s:.0f} s)")
+        after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, res.gains, label="tuned")
+        at_dt, _ = _evaluate(half, controller, res.gains, label=f"tuned, {half.n} cases, dt")
+        at_half, _ = _evaluate(half, controller, res.gains, dt=setup.dt / 2, label=f"tuned, {half.n} cases, dt/2")
+        ej.save_gains(args.out / f"{controller}_gains.json", res.gains)
+        ratio = before["mean_rms_e"] / after["mean_rms_e"] if after["mean_rms_e"] else None
+        report[controller] = {
+            "initial_gains": ej.gains_to_dict(initial[controller]), "tuned_gains": ej.gains_to_dict(res.gains),
+            "history": _history(res), "heldout_before": before, "heldout_after": after,
+            "half_dt_check": {"n": half.n, "mean_rms_e_dt": at_dt["mean_rms_e"],
+                              "mean_rms_e_half_dt": at_half["mean_rms_e"],
+                              "relative_change": abs(at_half["mean_rms_e"] / at_dt["mean_rms_e"] - 1)
+                              if at_dt["mean_rms_e"] and at_half["mean_rms_e"] else None,
+                              "n_unstable_half_dt": at_half["n_unstable"]},
+            "improvement": ratio}
+    arc, pid = report["arc"], report["pid"]
+    data = {
+        "config": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                   "dt": setup.dt, "t_final": setup.t_final, "t_settle": setup.t_settle, "u_max": U_MAX,
+                   "reference": "0.05 sin(2 pi t) m", "disturbance": "d_n + a sin(w t + phi), a < 1.4, w in [2, 20]",
+                   "tuned": list(runs["ARC"].space.names), "devices": N_DEVICES, "machine": platform.processor()
+                   or platform.machine(), "jax": jax.__version__},
+        # the issue's schema: the ARC run at the top level, PID beside it
+        "initial_gains": arc["initial_gains"], "tuned_gains": arc["tuned_gains"],
+        "loss_history": arc["history"]["loss_um"], "n_rejected": arc["history"]["n_rejected"],
+        "heldout_before": arc["heldout_before"], "heldout_after": arc["heldout_after"],
+        "half_dt_check": arc["half_dt_check"], "improvement": arc["improvement"],
+        "targets": {"improvement_at_least_10x": bool(arc["improvement"] and arc["improvement"] >= 10),
+                    "no_unstable_heldout": arc["heldout_after"]["n_unstable"] == 0,
+                    "max_u_within_u_max": bool(arc["heldout_after"]["max_u"] <= U_MAX),
+                    "half_dt_within_10pct": bool(arc["half_dt_check"]["relative_change"] is not None
+                                                 and arc["half_dt_check"]["relative_change"] <= 0.1)},
+        "arc": arc, "pid": pid,
+        "tuned_arc_vs_tuned_pid": (pid["heldout_after"]["mean_rms_e"] / arc["heldout_after"]["mean_rms_e"]
+                                   if arc["heldout_after"]["mean_rms_e"] else None),
+        "wall_s": time.perf_counter() - start,
+    }
+    write_json_atomic(args.out / "tune.json", data)
+    _figure(runs, rms, args.out / "tune.png")
+    print(f"\nARC: {arc['improvement']:.1f}x lower held-out mean rms_e; tuned ARC vs tuned PID "
+          f"{data['tuned_arc_vs_tuned_pid']:.1f}x; targets {data['targets']}")
+    print(f"wrote {args.out / 'tune.json'} and tune.png in {data['wall_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

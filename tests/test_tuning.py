@@ -1,0 +1,174 @@
+"""Gain tuning: parameterization, loss, gradients (forward = reverse = finite differences),
+rejection of divergent steps, exact resume, gains JSON."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+import ehs_jax as ej
+from ehs_jax import tuning
+
+# 2 cases x 0.02 s keep compile and run short; the loss is then a transient's,
+# which is all a derivative check needs.
+SHORT = dict(t_final=0.02, t_settle=0.01, batch_size=2)
+# Smooth friction for derivative checks: with the Coulomb plant the discrete map
+# jumps where an RK4 stage's velocity changes sign, and a central difference
+# straddling a jump is no derivative (see test_batch's worst-case check).
+SMOOTH = ej.TUNING._replace(plant_friction="tanh")
+# every term switched on; one loss for all tests, so that they share one compilation
+LOSS = ej.TuneLoss(effort=0.5, saturation=10.0, bound=0.1)
+
+
+def test_gain_space_roundtrip_freeze_and_projection(gains):
+    space = ej.gain_space("arc", freeze=("w2",))
+    assert "w2" not in space.names and "gamma" in space.names and len(space.names) == 11
+    p = space.encode(gains)
+    # log-parameterized gains sit at 0 at their scale: the design notes' balanced gains
+    np.testing.assert_allclose(p["w3"], 0.0, atol=1e-12)
+    np.testing.assert_allclose(p["gamma"], np.zeros(3), atol=1e-12)
+    back = space.decode(p, gains)
+    for f in dataclasses.fields(gains):
+        np.testing.assert_allclose(getattr(back, f.name), getattr(gains, f.name), rtol=1e-14)
+    # kI (initially 0) is linear and projected onto >= 0
+    projected = space.project({**p, "kI": jnp.asarray(-0.3)})
+    assert float(projected["kI"]) == 0.0
+    assert ej.gain_space("arc", params=("kp", "filter_pole")).names == ("kp", "filter_pole")
+    assert ej.gain_space("pid").names == ("kp", "ki", "kd", "kff")
+
+
+def test_bad_tuning_configuration_is_refused(gains):
+    with pytest.raises(ValueError, match="not a tunable"):
+        ej.gain_space("arc", params=("k5",))
+    with pytest.raises(ValueError, match="every parameter is frozen"):
+        ej.gain_space("pid", freeze=("kp", "ki", "kd", "kff"))
+    with pytest.raises(ValueError, match="must be > 0"):
+        ej.gain_space("arc", params=("kp", "k2s")).check(ej.replace(gains, k2s=0.0))
+    with pytest.raises(ValueError, match="reduction"):
+        ej.TuneLoss(reduction="median").validate("arc")
+    with pytest.raises(ValueError, match="ARC family only"):
+        ej.TuneLoss(bound=1.0).validate("pid")
+    with pytest.raises(ValueError, match="n_steps"):
+        ej.tune(jax.random.key(0), n_steps=0)
+    with pytest.raises(ValueError, match="gradient"):
+        ej.tune(jax.random.key(0), gradient="sideways")
+    with pytest.raises(ValueError, match="space is for"):
+        ej.tune(jax.random.key(0), "pid", space=ej.gain_space("arc"))
+
+
+def test_loss_reductions_and_terms(gains):
+    rms = jnp.array([1.0, 5.0, 2.0, 9.0, 3.0, 4.0, 8.0, 7.0, 6.0, 10.0]) * 1e-6
+    m = ej.CaseMetrics(rms_e=rms, max_e=rms, final_e=rms, max_u=rms, rms_u=jnp.full(10, 0.006),
+                       sat_frac=rms, u_excess=jnp.full(10, 0.003), max_V4_ratio=rms, status=jnp.zeros(10, jnp.int32))
+    assert float(ej.TuneLoss().reduce(rms)) == pytest.approx(5.5e-6)
+    assert float(ej.TuneLoss(reduction="max").reduce(rms)) == pytest.approx(10e-6)
+    # CVaR_0.8: the mean of the worst 20 % (2 of 10)
+    assert float(ej.TuneLoss(reduction="cvar", alpha=0.8).reduce(rms)) == pytest.approx(9.5e-6)
+    terms = ej.TuneLoss(effort=2.0, saturation=10.0, bound=3.0).terms(m, ej.replace(gains, k2=25.0), gains, 0.03)
+    assert terms["error"] == pytest.approx(5.5)                    # micrometres
+    assert terms["effort"] == pytest.approx(2.0 * 0.006 / 0.03)
+    assert terms["saturation"] == pytest.approx(10.0 * 0.003 / 0.03)
+    # halving min(k) doubles eps_V / lambda_V: +log 2 per unit weight
+    assert terms["bound"] == pytest.approx(3.0 * np.log(2.0))
+    assert terms["total"] == pytest.approx(sum(v for k, v in terms.items() if k != "total"))
+
+
+@pytest.fixture(scope="module")
+def objective():
+    """Compiled forward- and reverse-mode gradients of the smooth-friction tuning loss on 2 cases."""
+    setup = ej.default_benchmark()
+    cases = ej.tuning_cases(jax.random.key(3), 2)
+    space = ej.gain_space("arc")
+    loss = LOSS
+    out = {}
+    for mode in ("forward", "reverse"):
+        st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=SMOOTH, t_final=SHORT["t_final"],
+                                         t_settle=SHORT["t_settle"], u_limit=0.01, check_dt=False,
+                                         checkpoint=mode == "reverse",
+                                         partials="dense" if mode == "reverse" else "sparse")
+        out[mode] = (st, init, dyn)
+    # distinct k2, k3, k4: lambda_V = 2 min(k) has a kink where they tie (the defaults), and a
+    # central difference across a kink is no derivative
+    base = ej.replace(setup.gains, k3=60.0, k4=70.0)
+    flat, _ = ravel_pytree(space.encode(base))
+    return dict(base=base, cases=cases, space=space, loss=loss, flat=flat, prepared=out)
+
+
+def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
+    o = objective
+    grads = {}
+    for mode, (st, init, dyn) in o["prepared"].items():
+        value, grad, (terms, status) = tuning._value_and_grad(st, init, o["space"], o["loss"], mode, dyn,
+                                                              o["base"], o["flat"], o["cases"])
+        assert int(status) == 0 and np.all(np.isfinite(grad))
+        grads[mode] = (float(value), np.asarray(grad))
+    # checkpointed reverse mode (dense partials) and forward mode (sparse partials) are one derivative
+    assert grads["forward"][0] == pytest.approx(grads["reverse"][0], rel=1e-12)
+    np.testing.assert_allclose(grads["forward"][1], grads["reverse"][1], rtol=1e-8,
+                               atol=1e-10 * np.max(np.abs(grads["reverse"][1])))
+    # central differences of the whole simulation loss along random directions
+    st, init, dyn = o["prepared"]["forward"]
+    f = jax.jit(lambda x: tuning._loss_fn(st, init, o["space"], o["loss"], dyn, o["base"], x, o["cases"])[0])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        v = rng.standard_normal(o["flat"].shape[0])
+        v /= np.linalg.norm(v)
+        h = 1e-5
+        fd = (float(f(o["flat"] + h * v)) - float(f(o["flat"] - h * v))) / (2 * h)
+        assert grads["forward"][1] @ v == pytest.approx(fd, rel=1e-6, abs=1e-9)
+
+
+TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
+
+
+def test_tune_reduces_the_loss_and_never_returns_nan_gains():
+    fixed = ej.tuning_cases(jax.random.key(5), 2)
+    res = ej.tune(jax.random.key(7), "arc", n_steps=4, learning_rate=0.05, sampler=lambda key, n: fixed, **TUNE)
+    assert res.loss.shape == (4,) and res.accepted.all() and res.n_rejected == 0
+    assert np.all(np.diff(res.loss) < 0)  # on one fixed batch, each step lowers the loss
+    assert res.gradient == "forward" and np.all(np.isfinite(res.grad_norm))
+    flat = ravel_pytree(ej.gains_to_dict(res.gains))[0]
+    assert np.all(np.isfinite(flat))
+    # a huge step walks into the stiff region: rejected, backtracked, and the gains stay finite
+    wild = ej.tune(jax.random.key(7), "arc", n_steps=4, learning_rate=4.0, **TUNE)
+    assert wild.n_rejected >= 1 and wild.n_rejected == int(np.sum(np.isnan(wild.loss)))
+    assert np.all(wild.step_scale[1:][~wild.accepted[:-1]] < 1.0)  # each rejection halved the next trial step
+    assert np.all(np.isfinite(ravel_pytree(ej.gains_to_dict(wild.gains))[0]))
+
+
+def test_resume_continues_an_interrupted_run_exactly(tmp_path):
+    path = tmp_path / "ckpt.npz"
+    straight = ej.tune(jax.random.key(11), "pid", n_steps=4, **TUNE)
+    ej.tune(jax.random.key(11), "pid", n_steps=2, checkpoint_path=path, checkpoint_every=1, **TUNE)
+    resumed = ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, **TUNE)
+    np.testing.assert_array_equal(resumed.loss, straight.loss)
+    assert ej.gains_to_dict(resumed.gains) == ej.gains_to_dict(straight.gains)
+    with pytest.raises(ValueError, match="different tuning configuration"):
+        ej.tune(jax.random.key(12), "pid", n_steps=5, checkpoint_path=path, resume=True, **TUNE)
+
+
+def test_gains_json_roundtrip(tmp_path, gains):
+    tuned = ej.replace(gains, kp=31.5, gamma=np.array([2e-4, 50.0, 3e21]))
+    ej.save_gains(tmp_path / "g.json", tuned)
+    back = ej.load_gains(tmp_path / "g.json")
+    assert isinstance(back, ej.ARCGains) and ej.gains_to_dict(back) == ej.gains_to_dict(tuned)
+    # the tune.json mapping (field -> number, gamma a list of 3) loads straight into ARCGains
+    mapping = json.loads(json.dumps(ej.gains_to_dict(tuned)))
+    assert isinstance(mapping["gamma"], list) and len(mapping["gamma"]) == 3
+    assert ej.gains_to_dict(ej.ARCGains(**mapping)) == mapping
+    pid = ej.gains_from_dict(ej.gains_to_dict(ej.PIDGains(kp=0.3)))
+    assert isinstance(pid, ej.PIDGains) and float(pid.kp) == 0.3
+    with pytest.raises(ValueError, match="not a mapping"):
+        ej.gains_from_dict({"kp": 1.0, "nonsense": 2.0})
+
+
+def test_heldout_summary_counts_unstable_cases():
+    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(8)),
+                       status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
+    s = ej.heldout_summary(m)
+    assert s["n_unstable"] == 1 and s["n"] == 3
+    assert s["mean_rms_e"] == pytest.approx(2e-6) and s["max_u"] == pytest.approx(5.0)
