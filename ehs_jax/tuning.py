@@ -301,18 +301,19 @@ class _State(NamedTuple):
 
 
 def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases: Cases):
-    """log(loss) at flat parameters over a batch, and (terms, OR of the cases' status bits)."""
+    """log(loss) at flat parameters over a batch, and (terms, number of DIVERGED cases)."""
     _, unravel = ravel_pytree(space.encode(base))
     gains = space.decode(unravel(flat), base)
     d = dyn._replace(gains=gains)
     metrics = jax.vmap(lambda c: _run(st, init, _case_dyn(st, d, c))[0])(cases)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
-    status = jax.lax.reduce(metrics.status, np.int32(0), jax.lax.bitwise_or, (0,))
-    return jnp.log(terms["total"]), (terms, status)
+    # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
+    n_diverged = jnp.sum(((metrics.status & int(Status.DIVERGED)) != 0).astype(jnp.int32))
+    return jnp.log(terms["total"]), (terms, n_diverged)
 
 
 def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases):
-    """(log loss, d log loss / d flat, (terms, status)) by forward or reverse mode."""
+    """(log loss, d log loss / d flat, (terms, n_diverged)) by forward or reverse mode."""
     fn = lambda f: _loss_fn(st, init, space, loss, dyn, base, f, cases)  # noqa: E731
     if gradient == "reverse":
         (value, aux), grad = jax.value_and_grad(fn, has_aux=True)(flat)
@@ -478,9 +479,8 @@ def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key,
     """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack."""
     trial = _project_flat(state.p + state.scale * state.update, space, unravel)
     cases = jax.device_put(sampler(jax.random.fold_in(key, state.step), batch_size), shard)
-    value, grad, (terms, status) = jax.device_get(value_and_grad(trial, cases))
-    ok = (np.isfinite(value) and bool(np.all(np.isfinite(grad)))
-          and (int(status) & int(Status.DIVERGED)) == 0)
+    value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, cases))
+    ok = np.isfinite(value) and bool(np.all(np.isfinite(grad))) and int(n_diverged) == 0
     log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()}) for k, v in state.log.items()}
     log["accepted"].append(bool(ok))
     log["step_scale"].append(float(state.scale))

@@ -144,8 +144,10 @@ def main(argv=None) -> dict:
         save_figure_atomic(fig, figures[-1], dpi=100)
         plt.close(fig)
         del results
-    report["wall_s"] = time.perf_counter() - t_start
-    write_json_atomic(args.out / "robustness.json", report)
+        # after every scenario, so that a long run interrupted later keeps what it finished
+        report["wall_s"] = time.perf_counter() - t_start
+        report["complete"] = s_name == list(SCENARIOS)[-1]
+        write_json_atomic(args.out / "robustness.json", report)
     print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
     return report
 

@@ -42,8 +42,9 @@ from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 U_MAX = 0.03
 
 
-def _evaluate(cases, controller, gains, dt=None, label=""):
-    res = ej.run_batch(cases, controller, gains=gains, scenario=ej.TUNING, u_limit=U_MAX, dt=dt, progress=True)
+def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
+    res = ej.run_batch(cases, controller, gains=gains, scenario=ej.TUNING, u_limit=U_MAX, t_final=t_final, dt=dt,
+                       progress=True)
     summary = ej.heldout_summary(res.metrics)
     summary["wall_s"] = res.wall_s
     print(f"  {label:<28} mean rms_e {summary['mean_rms_e'] * 1e6:9.2f} um  p95 {summary['p95_rms_e'] * 1e6:9.2f} um"
@@ -53,6 +54,7 @@ def _evaluate(cases, controller, gains, dt=None, label=""):
 
 def _tune_one(controller, args, key, out: Path):
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
+                   t_final=args.t_final,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha),
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
                    resume=args.resume, progress=True)
@@ -89,12 +91,13 @@ def _figure(runs: dict, rms: dict, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", type=int, default=64, help="cases per training step")
+    ap.add_argument("--cases", type=int, default=16, help="cases per training step")
     ap.add_argument("--heldout", type=int, default=1024, help="held-out validation cases")
-    ap.add_argument("--steps", type=int, default=12, help="training steps per controller")
+    ap.add_argument("--steps", type=int, default=16, help="training steps per controller")
     ap.add_argument("--out", type=Path, default=Path("results/tune"))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lr", type=float, default=0.25, help="Adam step in log-gain units")
+    ap.add_argument("--t-final", type=float, default=2.0, help="horizon [s]; errors count after t_final / 2")
+    ap.add_argument("--lr", type=float, default=0.4, help="Adam step in log-gain units")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
@@ -111,13 +114,14 @@ def main() -> None:
     report, runs, rms = {}, {}, {}
     for controller in ("arc", "pid"):
         print(f"\n{controller.upper()}: held-out before")
-        before, rms[(controller.upper(), "before")] = _evaluate(heldout, controller, initial[controller], label="initial")
+        before, rms[(controller.upper(), "before")] = _evaluate(heldout, controller, initial[controller], args.t_final,
+                                                             label="initial")
         res = _tune_one(controller, args, k_train, args.out)
         runs[controller.upper()] = res
         print(f"{controller.upper()}: held-out after ({res.n_rejected} rejected steps, {res.wall_s:.0f} s)")
-        after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, res.gains, label="tuned")
-        at_dt, _ = _evaluate(half, controller, res.gains, label=f"tuned, {half.n} cases, dt")
-        at_half, _ = _evaluate(half, controller, res.gains, dt=setup.dt / 2, label=f"tuned, {half.n} cases, dt/2")
+        after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, res.gains, args.t_final, label="tuned")
+        at_dt, _ = _evaluate(half, controller, res.gains, args.t_final, label=f"tuned, {half.n} cases, dt")
+        at_half, _ = _evaluate(half, controller, res.gains, args.t_final, dt=setup.dt / 2, label=f"tuned, {half.n} cases, dt/2")
         ej.save_gains(args.out / f"{controller}_gains.json", res.gains)
         ratio = before["mean_rms_e"] / after["mean_rms_e"] if after["mean_rms_e"] else None
         report[controller] = {
@@ -132,7 +136,7 @@ def main() -> None:
     arc, pid = report["arc"], report["pid"]
     data = {
         "config": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                   "dt": setup.dt, "t_final": setup.t_final, "t_settle": setup.t_settle, "u_max": U_MAX,
+                   "dt": setup.dt, "t_settle": args.t_final / 2, "u_max": U_MAX,
                    "reference": "0.05 sin(2 pi t) m", "disturbance": "d_n + a sin(w t + phi), a < 1.4, w in [2, 20]",
                    "tuned": list(runs["ARC"].space.names), "devices": N_DEVICES, "machine": platform.processor()
                    or platform.machine(), "jax": jax.__version__},

@@ -46,8 +46,10 @@ def test_jit_vmap_grad_and_no_recompilation(model, gains, bounds):
     assert np.all(np.isfinite(np.asarray(a)))
     # the batched result equals single runs
     np.testing.assert_allclose(a[1], final_error(40.0, 50.0), rtol=1e-10)
-    # grad through the whole simulation matches central finite differences
-    grad = jax.jit(jax.grad(final_error, argnums=(0, 1)))
+    # the derivative through the whole simulation matches central finite differences (forward
+    # mode: at two parameters it compiles in a fraction of reverse mode's time; checkpointed
+    # reverse mode is checked against forward mode in test_tuning)
+    grad = jax.jit(jax.jacfwd(final_error, argnums=(0, 1)))
     dm, dk2 = grad(60.0, 50.0)
     h_m, h_k = 1e-4 * 60.0, 1e-4 * 50.0
     fd_m = (final_error(60.0 + h_m, 50.0) - final_error(60.0 - h_m, 50.0)) / (2 * h_m)

@@ -102,9 +102,9 @@ def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
     o = objective
     grads = {}
     for mode, (st, init, dyn) in o["prepared"].items():
-        value, grad, (terms, status) = tuning._value_and_grad(st, init, o["space"], o["loss"], mode, dyn,
+        value, grad, (terms, n_diverged) = tuning._value_and_grad(st, init, o["space"], o["loss"], mode, dyn,
                                                               o["base"], o["flat"], o["cases"])
-        assert int(status) == 0 and np.all(np.isfinite(grad))
+        assert int(n_diverged) == 0 and np.all(np.isfinite(grad))
         grads[mode] = (float(value), np.asarray(grad))
     # checkpointed reverse mode (dense partials) and forward mode (sparse partials) are one derivative
     assert grads["forward"][0] == pytest.approx(grads["reverse"][0], rel=1e-12)
