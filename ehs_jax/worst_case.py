@@ -15,6 +15,7 @@ number of simulations.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any, NamedTuple
 
@@ -115,19 +116,37 @@ class WorstCase(NamedTuple):
                 "search_s": self.search_s, "random_s": self.random_s}
 
 
-def _objective_fns(st, init, dyn, box, setup):
-    def rms(q_one):
-        case = jax.tree_util.tree_map(lambda a: a[0], cases_from_unit(q_one[None], box, setup))
-        metrics, _ = _run(st, init, _case_dyn(st, dyn, case))
-        return metrics.rms_e, metrics.status
+def _rms(st, init, dyn, box, setup, q_one):
+    case = jax.tree_util.tree_map(lambda a: a[0], cases_from_unit(q_one[None], box, setup))
+    metrics, _ = _run(st, init, _case_dyn(st, dyn, case))
+    return metrics.rms_e, metrics.status
 
-    def value_and_grad(q_one):
+
+def _forward_impl(st, init, dyn, box, setup, q):
+    return jax.vmap(lambda x: _rms(st, init, dyn, box, setup, x))(q)
+
+
+def _value_and_grad_impl(st, init, dyn, box, setup, q):
+    def one(q_one):
         eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
-        value, tangent, status = jax.vmap(lambda t: jax.jvp(rms, (q_one,), (t,), has_aux=True),
-                                          out_axes=(None, 0, None))(eye)
+        value, tangent, status = jax.vmap(
+            lambda t: jax.jvp(lambda x: _rms(st, init, dyn, box, setup, x), (q_one,), (t,), has_aux=True),
+            out_axes=(None, 0, None))(eye)
         return value, status, tangent
 
-    return jax.jit(jax.vmap(rms)), jax.jit(jax.vmap(value_and_grad))
+    return jax.vmap(one)(q)
+
+
+# Module-level, with only the loop's structure static: the ARC family (ARC, DRC,
+# AC, nominal differ in traced weights) shares one compilation per scenario.
+_forward = jax.jit(_forward_impl, static_argnums=(0, 1))
+_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
+
+
+def _objective_fns(st, init, dyn, box, setup):
+    """(q -> (rms_e, status), q -> (rms_e, status, d rms_e / d q)) over a batch of unit-box points."""
+    args = (st, init, dyn, box, setup)
+    return functools.partial(_forward, *args), functools.partial(_value_and_grad, *args)
 
 
 def _stable(status):

@@ -88,14 +88,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk", type=int, default=1024, help="cases per compiled call")
     ap.add_argument("--search-starts", type=int, default=None, help="default: 8, or 4 below 1024 cases")
-    ap.add_argument("--search-iters", type=int, default=None, help="default: 5, or 3 below 1024 cases")
+    ap.add_argument("--search-iters", type=int, default=None, help="default: 5, or 2 below 1024 cases")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
     big = args.cases >= 1024
     starts = args.search_starts or (8 if big else 4)
-    iters = args.search_iters or (5 if big else 3)
+    iters = args.search_iters or (5 if big else 2)
     t_settle = min(args.t_settle, args.t_final / 2)
     setup = ej.default_benchmark()
     key_cases, key_search = jax.random.split(jax.random.key(args.seed))
