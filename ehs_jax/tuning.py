@@ -43,7 +43,7 @@ from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, Status, _run, _with_fields
 
-__all__ = ["GainSpace", "gain_space", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
+__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
            "ARC_TUNABLE", "PID_TUNABLE"]
 
@@ -256,6 +256,43 @@ def heldout_summary(metrics: CaseMetrics) -> dict:
             "max_rms_e": finite(np.max(rms_e)) if rms_e.size else None,
             "max_u": finite(np.nanmax(np.asarray(metrics.max_u))),
             "n_unstable": int(np.sum(~stable)), "n": int(status.size)}
+
+
+# ------------------------------------------------------------------ safety back-off
+
+class BackOff(NamedTuple):
+    """Result of :func:`back_off`: the gains chosen and what each fraction tried gave."""
+
+    gains: Any
+    fraction: float | None
+    tried: list  # [{fraction, **heldout_summary}]
+
+
+def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
+             u_limit: float = 0.03, **run_batch_kw) -> BackOff:
+    """Step back from the tuned point toward the start until a validation batch holds.
+
+    A finite training batch cannot reveal the rare case that the tuned gains
+    make too stiff for dt.  For each fraction s (largest first) this runs
+    ``cases`` (a validation batch disjoint from any held-out one) with the
+    gains at p0 + s (p - p0) in the tuning space and returns the first with no
+    DIVERGED case and max |u| <= u_limit.  ``fraction`` is None (and ``gains``
+    the starting gains) if none qualifies.  Keywords go to
+    :func:`~ehs_jax.run_batch` (scenario, t_final, dt, ...).
+    """
+    from .batch import run_batch
+
+    space, base = result.space, result.initial_gains
+    p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
+    tried = []
+    for s in fractions:
+        gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
+        res = run_batch(cases, "pid" if space.kind == "pid" else "arc", gains=gains, u_limit=u_limit, **run_batch_kw)
+        summary = heldout_summary(res.metrics)
+        tried.append({"fraction": float(s), **summary})
+        if summary["n_unstable"] == 0 and summary["max_u"] is not None and summary["max_u"] <= u_limit:
+            return BackOff(gains, float(s), tried)
+    return BackOff(base, None, tried)
 
 
 # ------------------------------------------------------------------ the tuner

@@ -14,7 +14,13 @@ both are tuned with the same loss, optimizer, training batches and number of
 steps.  Every training step draws a fresh batch of --cases cases from the
 training key stream; the held-out batch comes from a disjoint key.  The tuned
 ARC gains are re-validated at dt/2 on a subset of the held-out cases, so that
-tuning cannot exploit the integrator.  Writes OUT/tune.json, OUT/tune.png and
+tuning cannot exploit the integrator.
+
+A finite training batch cannot reveal the rare case that the tuned gains make
+too stiff for dt (measured: 6 of 1024 held-out cases diverged at the last
+iterate, all stable at dt/4).  So the tuned step is backed off toward the
+start (ej.back_off) until a validation batch from the training stream has no
+divergence and max |u| <= u_max.  Writes OUT/tune.json, OUT/tune.png and
 OUT/{arc,pid}_gains.json (loadable with ej.load_gains); a checkpoint per
 controller lets --resume continue an interrupted run.
 """
@@ -40,6 +46,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 U_MAX = 0.03
+# fractions of the tuned step (in log-gain space) tried by the safety back-off, largest first
+FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4)
 
 
 def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
@@ -101,6 +109,7 @@ def main() -> None:
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
+    ap.add_argument("--validation", type=int, default=512, help="validation cases of the safety back-off")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
     ap.add_argument("--checkpoint-every", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="continue from OUT/*_checkpoint.npz")
@@ -109,6 +118,8 @@ def main() -> None:
     k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
     heldout = ej.tuning_cases(k_heldout, args.heldout)
     half = heldout.take(np.arange(min(args.half_dt_cases, args.heldout)))
+    # from the training stream, past every step's batch: disjoint from the held-out key
+    validation = ej.tuning_cases(jax.random.fold_in(k_train, 10 ** 6), args.validation)
     setup = ej.default_benchmark()
     initial = {"arc": setup.gains, "pid": setup.pid_gains}
     report, runs, rms = {}, {}, {}
@@ -118,14 +129,25 @@ def main() -> None:
                                                              label="initial")
         res = _tune_one(controller, args, k_train, args.out)
         runs[controller.upper()] = res
-        print(f"{controller.upper()}: held-out after ({res.n_rejected} rejected steps, {res.wall_s:.0f} s)")
-        after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, res.gains, args.t_final, label="tuned")
-        at_dt, _ = _evaluate(half, controller, res.gains, args.t_final, label=f"tuned, {half.n} cases, dt")
-        at_half, _ = _evaluate(half, controller, res.gains, args.t_final, dt=setup.dt / 2, label=f"tuned, {half.n} cases, dt/2")
-        ej.save_gains(args.out / f"{controller}_gains.json", res.gains)
+        print(f"{controller.upper()}: back-off on {validation.n} validation cases ({res.n_rejected} rejected steps, "
+              f"{res.wall_s:.0f} s)")
+        bo = ej.back_off(res, validation, fractions=FRACTIONS, u_limit=U_MAX, scenario=ej.TUNING,
+                         t_final=args.t_final, progress=True)
+        for t in bo.tried:
+            print(f"  fraction {t['fraction']:.2f}: unstable {t['n_unstable']}/{t['n']}, max|u| "
+                  f"{t['max_u'] * 1e3:.3g} mA, mean rms_e {t['mean_rms_e'] * 1e6:.3g} um")
+        tuned = bo.gains
+        print(f"{controller.upper()}: held-out after")
+        after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, tuned, args.t_final, label="tuned")
+        at_dt, _ = _evaluate(half, controller, tuned, args.t_final, label=f"tuned, {half.n} cases, dt")
+        at_half, _ = _evaluate(half, controller, tuned, args.t_final, dt=setup.dt / 2,
+                               label=f"tuned, {half.n} cases, dt/2")
+        ej.save_gains(args.out / f"{controller}_gains.json", tuned)
         ratio = before["mean_rms_e"] / after["mean_rms_e"] if after["mean_rms_e"] else None
         report[controller] = {
-            "initial_gains": ej.gains_to_dict(initial[controller]), "tuned_gains": ej.gains_to_dict(res.gains),
+            "initial_gains": ej.gains_to_dict(initial[controller]), "tuned_gains": ej.gains_to_dict(tuned),
+            "last_iterate_gains": ej.gains_to_dict(res.gains),
+            "back_off": {"fraction": bo.fraction, "validation_cases": validation.n, "tried": bo.tried},
             "history": _history(res), "heldout_before": before, "heldout_after": after,
             "half_dt_check": {"n": half.n, "mean_rms_e_dt": at_dt["mean_rms_e"],
                               "mean_rms_e_half_dt": at_half["mean_rms_e"],
