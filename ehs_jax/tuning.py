@@ -162,7 +162,10 @@ class TuneLoss(NamedTuple):
       saturation * mean(u_excess / u_limit), u_excess the RMS of
         max(|u| - u_limit, 0) (zero while u stays in range);
       bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
-        ultimate bound on V4, tightened along with the measured error (ARC only).
+        ultimate bound on V4, tightened along with the measured error (ARC only);
+      peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
+        worst case's peak current, which the RMS-type saturation term lets
+        through (it is brief).
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -172,13 +175,14 @@ class TuneLoss(NamedTuple):
     saturation: float = 1e3
     bound: float = 0.0
     e_scale: float = 1e-6
+    peak: float = 0.0
 
     def validate(self, kind: str) -> None:
         if self.reduction not in ("mean", "cvar", "max"):
             raise ValueError(f"TuneLoss.reduction must be 'mean', 'cvar' or 'max', got {self.reduction!r}")
         if not 0 <= self.alpha < 1:
             raise ValueError(f"TuneLoss.alpha must be in [0, 1), got {self.alpha!r}")
-        for name in ("effort", "saturation", "bound"):
+        for name in ("effort", "saturation", "bound", "peak"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TuneLoss.{name} must be >= 0, got {getattr(self, name)!r}")
         if self.e_scale <= 0:
@@ -202,6 +206,8 @@ class TuneLoss(NamedTuple):
             out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
         if self.saturation:
             out["saturation"] = self.saturation * jnp.mean(m.u_excess) / u_limit
+        if self.peak:
+            out["peak"] = self.peak * jnp.max(jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
         if self.bound:
             ratio = (gains.eps_V / gains.lambda_V) / (gains0.eps_V / gains0.lambda_V)
             out["bound"] = self.bound * jnp.log(ratio)
@@ -246,7 +252,7 @@ def load_gains(path):
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
-    """mean_rms_e, p95_rms_e, max_rms_e [m] over stable cases, max_u [A] over all, n_unstable, n."""
+    """mean_rms_e, p95_rms_e, max_rms_e [m] and max_u [A] over stable cases (None if none), n_unstable, n."""
     status = np.asarray(metrics.status)
     stable = (status & int(Status.DIVERGED)) == 0
     rms_e = np.asarray(metrics.rms_e)[stable]
@@ -254,7 +260,7 @@ def heldout_summary(metrics: CaseMetrics) -> dict:
     return {"mean_rms_e": finite(np.mean(rms_e)) if rms_e.size else None,
             "p95_rms_e": finite(np.percentile(rms_e, 95)) if rms_e.size else None,
             "max_rms_e": finite(np.max(rms_e)) if rms_e.size else None,
-            "max_u": finite(np.nanmax(np.asarray(metrics.max_u))),
+            "max_u": finite(np.max(np.asarray(metrics.max_u)[stable])) if rms_e.size else None,
             "n_unstable": int(np.sum(~stable)), "n": int(status.size)}
 
 
@@ -307,8 +313,9 @@ class TuneResult(NamedTuple):
     accepted: (n_steps,) bool.  n_rejected: rejected trials.
     grad_norm: (n_steps,) global norm of the gradient of log(loss).
     step_scale: (n_steps,) backtracking factor of each trial.
-    gradient: "forward" or "reverse".  wall_s: time of the steps run by this
-    call (compile included).  space: the :class:`GainSpace`.
+    gradient: "forward" or "reverse".  wall_s: time of all steps, over every
+    resumed call (compile included; runs checkpointed before this was
+    recorded count from their resume).  space: the :class:`GainSpace`.
     """
 
     gains: Any
@@ -481,12 +488,13 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     if resume and path is not None and path.exists():
         state = _load_checkpoint(path, state, config)
 
-    start = time.perf_counter()
+    start = time.perf_counter() - state.log.get("wall_s", 0.0)  # continue the clock of a resumed run
     bar = progress_bar(n_steps, f"tune {controller}", progress)
     bar.update(min(state.step, n_steps))
     while state.step < n_steps:
         state = _tune_step(state, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
                            max_backtracks)
+        state.log["wall_s"] = time.perf_counter() - start
         last = state.log["loss"][-1]
         bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
         bar.update(1)
@@ -518,7 +526,8 @@ def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key,
     cases = jax.device_put(sampler(jax.random.fold_in(key, state.step), batch_size), shard)
     value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, cases))
     ok = np.isfinite(value) and bool(np.all(np.isfinite(grad))) and int(n_diverged) == 0
-    log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()}) for k, v in state.log.items()}
+    log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()} if isinstance(v, dict) else v)
+           for k, v in state.log.items()}
     log["accepted"].append(bool(ok))
     log["step_scale"].append(float(state.scale))
     log["grad_norm"].append(float(np.linalg.norm(grad)) if ok else None)

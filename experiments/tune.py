@@ -47,7 +47,11 @@ from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 U_MAX = 0.03
 # fractions of the tuned step (in log-gain space) tried by the safety back-off, largest first
-FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4)
+FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
+
+
+def _fmt(value, scale: float) -> str:
+    return "-" if value is None else f"{value * scale:.3g}"
 
 
 def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
@@ -55,15 +59,15 @@ def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
                        progress=True)
     summary = ej.heldout_summary(res.metrics)
     summary["wall_s"] = res.wall_s
-    print(f"  {label:<28} mean rms_e {summary['mean_rms_e'] * 1e6:9.2f} um  p95 {summary['p95_rms_e'] * 1e6:9.2f} um"
-          f"  max|u| {summary['max_u'] * 1e3:6.2f} mA  unstable {summary['n_unstable']}/{summary['n']}")
+    print(f"  {label:<28} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  p95 {_fmt(summary['p95_rms_e'], 1e6)} um"
+          f"  max|u| {_fmt(summary['max_u'], 1e3)} mA  unstable {summary['n_unstable']}/{summary['n']}")
     return summary, np.asarray(res.metrics.rms_e)
 
 
 def _tune_one(controller, args, key, out: Path):
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
                    t_final=args.t_final,
-                   gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha),
+                   gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
                    resume=args.resume, progress=True)
 
@@ -109,6 +113,7 @@ def main() -> None:
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
+    ap.add_argument("--peak", type=float, default=0.0, help="weight of the batch's worst peak |u| over u_max")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the safety back-off")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
     ap.add_argument("--checkpoint-every", type=int, default=2)
@@ -134,8 +139,8 @@ def main() -> None:
         bo = ej.back_off(res, validation, fractions=FRACTIONS, u_limit=U_MAX, scenario=ej.TUNING,
                          t_final=args.t_final, progress=True)
         for t in bo.tried:
-            print(f"  fraction {t['fraction']:.2f}: unstable {t['n_unstable']}/{t['n']}, max|u| "
-                  f"{t['max_u'] * 1e3:.3g} mA, mean rms_e {t['mean_rms_e'] * 1e6:.3g} um")
+            print(f"  fraction {t['fraction']:.2f}: unstable {t['n_unstable']}/{t['n']}, over stable cases "
+                  f"max|u| {_fmt(t['max_u'], 1e3)} mA, mean rms_e {_fmt(t['mean_rms_e'], 1e6)} um")
         tuned = bo.gains
         print(f"{controller.upper()}: held-out after")
         after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, tuned, args.t_final, label="tuned")
@@ -169,7 +174,8 @@ def main() -> None:
         "half_dt_check": arc["half_dt_check"], "improvement": arc["improvement"],
         "targets": {"improvement_at_least_10x": bool(arc["improvement"] and arc["improvement"] >= 10),
                     "no_unstable_heldout": arc["heldout_after"]["n_unstable"] == 0,
-                    "max_u_within_u_max": bool(arc["heldout_after"]["max_u"] <= U_MAX),
+                    "max_u_within_u_max": bool(arc["heldout_after"]["max_u"] is not None
+                                              and arc["heldout_after"]["max_u"] <= U_MAX),
                     "half_dt_within_10pct": bool(arc["half_dt_check"]["relative_change"] is not None
                                                  and arc["half_dt_check"]["relative_change"] <= 0.1)},
         "arc": arc, "pid": pid,

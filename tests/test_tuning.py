@@ -68,7 +68,10 @@ def test_loss_reductions_and_terms(gains):
     assert float(ej.TuneLoss(reduction="max").reduce(rms)) == pytest.approx(10e-6)
     # CVaR_0.8: the mean of the worst 20 % (2 of 10)
     assert float(ej.TuneLoss(reduction="cvar", alpha=0.8).reduce(rms)) == pytest.approx(9.5e-6)
-    terms = ej.TuneLoss(effort=2.0, saturation=10.0, bound=3.0).terms(m, ej.replace(gains, k2=25.0), gains, 0.03)
+    m = m._replace(max_u=jnp.linspace(0.01, 0.036, 10))
+    terms = ej.TuneLoss(effort=2.0, saturation=10.0, bound=3.0, peak=5.0).terms(m, ej.replace(gains, k2=25.0),
+                                                                              gains, 0.03)
+    assert terms["peak"] == pytest.approx(5.0 * 0.006 / 0.03)  # the worst case's peak, 6 mA over
     assert terms["error"] == pytest.approx(5.5)                    # micrometres
     assert terms["effort"] == pytest.approx(2.0 * 0.006 / 0.03)
     assert terms["saturation"] == pytest.approx(10.0 * 0.003 / 0.03)
@@ -171,4 +174,24 @@ def test_heldout_summary_counts_unstable_cases():
                        status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
     s = ej.heldout_summary(m)
     assert s["n_unstable"] == 1 and s["n"] == 3
-    assert s["mean_rms_e"] == pytest.approx(2e-6) and s["max_u"] == pytest.approx(5.0)
+    # the diverged case's current (5 A) is no maximum of the stable ones
+    assert s["mean_rms_e"] == pytest.approx(2e-6) and s["max_u"] == pytest.approx(3e-6)
+
+
+def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
+    res = ej.tune(jax.random.key(7), "arc", n_steps=2, learning_rate=0.05, **TUNE)
+    val = ej.tuning_cases(jax.random.key(8), 2)
+    kw = dict(scenario=SMOOTH, t_final=SHORT["t_final"], t_settle=SHORT["t_settle"])
+    # nothing binds: the tuned point itself is kept
+    keep = ej.back_off(res, val, fractions=(1.0, 0.5), u_limit=1.0, **kw)
+    assert keep.fraction == 1.0 and len(keep.tried) == 1
+    np.testing.assert_allclose(ravel_pytree(ej.gains_to_dict(keep.gains))[0],
+                               ravel_pytree(ej.gains_to_dict(res.gains))[0], rtol=1e-13)
+    # the fraction interpolates in the tuning space: 0.5 is the geometric mean of log gains
+    half = ej.back_off(res, val, fractions=(0.5,), u_limit=1.0, **kw)
+    np.testing.assert_allclose(half.gains.kp, np.sqrt(float(res.gains.kp) * float(res.initial_gains.kp)), rtol=1e-12)
+    # an unreachable current limit: every fraction is tried and refused, the start is returned
+    none = ej.back_off(res, val, fractions=(1.0, 0.5), u_limit=1e-9, **kw)
+    assert none.fraction is None and [t["fraction"] for t in none.tried] == [1.0, 0.5]
+    assert all(t["max_u"] > 1e-9 for t in none.tried)
+    assert ej.gains_to_dict(none.gains) == ej.gains_to_dict(res.initial_gains)
