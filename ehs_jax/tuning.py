@@ -36,7 +36,7 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
-from .batch import MATCHED, Scenario, _case_dyn, prepare_batch
+from .batch import Scenario, _case_dyn, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, sample_cases
 from .io import atomic_path, write_json_atomic

@@ -52,7 +52,7 @@ def _table(name: str, rows: dict) -> None:
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
           f"{'unstable':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
-        rms, wc = r["rms_e"], r["worst_case"]
+        rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": float("nan")}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
               f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {fmt(wc['rms_e']):>10} {wc['ratio_to_random']:9.2f}")
@@ -89,6 +89,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--chunk", type=int, default=1024, help="cases per compiled call")
     ap.add_argument("--search-starts", type=int, default=None, help="default: 8, or 4 below 1024 cases")
     ap.add_argument("--search-iters", type=int, default=None, help="default: 5, or 2 below 1024 cases")
+    ap.add_argument("--search-scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS),
+                    help="scenarios that get a worst-case search (worst_case is null in the others)")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     args = ap.parse_args(argv)
     if args.cases < 1:
@@ -109,7 +111,8 @@ def main(argv=None) -> dict:
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
         "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
         "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
-        "worst_case_search": {"starts": starts, "iterations": iters, "optimizer": "optax.adam(0.05)",
+        "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
+                              "optimizer": "optax.adam(0.05)",
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
         "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
@@ -124,12 +127,14 @@ def main(argv=None) -> dict:
             res = ej.run_batch(cases, c, setup=setup, scenario=scenario, t_final=args.t_final, t_settle=t_settle,
                                chunk_size=args.chunk, save_every=save_every, fields=("e", "u", "theta_hat", "V4"),
                                progress=True)
-            wc = ej.worst_case_search(jax.random.fold_in(key_search, CONTROLLERS.index(c)), c, setup=setup,
-                                      scenario=scenario, t_final=args.t_final, t_settle=t_settle,
-                                      n_starts=starts, n_iters=iters, progress=True)
+            wc = None
+            if s_name in args.search_scenarios:
+                wc = ej.worst_case_search(jax.random.fold_in(key_search, CONTROLLERS.index(c)), c, setup=setup,
+                                          scenario=scenario, t_final=args.t_final, t_settle=t_settle,
+                                          n_starts=starts, n_iters=iters, progress=True).as_dict()
             summary = res.summary()
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
-                       "pressure_limit": summary["pressure_limit"], "worst_case": wc.as_dict(),
+                       "pressure_limit": summary["pressure_limit"], "worst_case": wc,
                        "wall_s": res.wall_s}
             results[c] = res
         report["scenarios"][s_name] = {"controllers": rows, "save_every": save_every}

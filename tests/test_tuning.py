@@ -126,6 +126,7 @@ def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
 
 
 TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
+TUNE_PID = dict(TUNE, loss=LOSS._replace(bound=0.0))  # PID has no Theorem 1 bound
 
 
 def test_tune_reduces_the_loss_and_never_returns_nan_gains():
@@ -145,13 +146,13 @@ def test_tune_reduces_the_loss_and_never_returns_nan_gains():
 
 def test_resume_continues_an_interrupted_run_exactly(tmp_path):
     path = tmp_path / "ckpt.npz"
-    straight = ej.tune(jax.random.key(11), "pid", n_steps=4, **TUNE)
-    ej.tune(jax.random.key(11), "pid", n_steps=2, checkpoint_path=path, checkpoint_every=1, **TUNE)
-    resumed = ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, **TUNE)
+    straight = ej.tune(jax.random.key(11), "pid", n_steps=4, **TUNE_PID)
+    ej.tune(jax.random.key(11), "pid", n_steps=2, checkpoint_path=path, checkpoint_every=1, **TUNE_PID)
+    resumed = ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, **TUNE_PID)
     np.testing.assert_array_equal(resumed.loss, straight.loss)
     assert ej.gains_to_dict(resumed.gains) == ej.gains_to_dict(straight.gains)
     with pytest.raises(ValueError, match="different tuning configuration"):
-        ej.tune(jax.random.key(12), "pid", n_steps=5, checkpoint_path=path, resume=True, **TUNE)
+        ej.tune(jax.random.key(12), "pid", n_steps=5, checkpoint_path=path, resume=True, **TUNE_PID)
 
 
 def test_gains_json_roundtrip(tmp_path, gains):
