@@ -108,11 +108,12 @@ class WorstCase(NamedTuple):
     random_s: float
 
     def as_dict(self) -> dict:
-        """JSON-ready summary."""
-        return {"rms_e": self.rms_e, "status": self.status, "theta": self.theta.tolist(),
+        """JSON-ready summary; a diverged worst case has rms_e (and ratio) None and status DIVERGED."""
+        finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
+        return {"rms_e": finite(self.rms_e), "status": self.status, "theta": self.theta.tolist(),
                 "disturbance": {"amplitude": self.amplitude, "omega": self.omega, "phase": self.phase},
-                "random_worst_rms_e": self.random_worst, "ratio_to_random": self.ratio,
-                "n_simulations": self.n_simulations, "best_initial_rms_e": float(np.nanmax(self.history[0])),
+                "random_worst_rms_e": finite(self.random_worst), "ratio_to_random": finite(self.ratio),
+                "n_simulations": self.n_simulations, "best_initial_rms_e": finite(np.nanmax(self.history[0])),
                 "search_s": self.search_s, "random_s": self.random_s}
 
 

@@ -52,10 +52,10 @@ def _table(name: str, rows: dict) -> None:
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
           f"{'unstable':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
-        rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": float("nan")}
+        rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
-              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {fmt(wc['rms_e']):>10} {wc['ratio_to_random']:9.2f}")
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
 def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
