@@ -166,6 +166,9 @@ class TuneLoss(NamedTuple):
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
         worst case's peak current, which the RMS-type saturation term lets
         through (it is brief).
+    A DIVERGED case enters R with rms_e = ``diverged_rms`` [m], a constant
+    (no gradient: its truncated run says nothing about the gains); whether a
+    step with such cases is accepted at all is :func:`tune`'s ``max_diverged``.
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -176,6 +179,7 @@ class TuneLoss(NamedTuple):
     bound: float = 0.0
     e_scale: float = 1e-6
     peak: float = 0.0
+    diverged_rms: float = 1e-2
 
     def validate(self, kind: str) -> None:
         if self.reduction not in ("mean", "cvar", "max"):
@@ -185,8 +189,9 @@ class TuneLoss(NamedTuple):
         for name in ("effort", "saturation", "bound", "peak"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TuneLoss.{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.e_scale <= 0:
-            raise ValueError(f"TuneLoss.e_scale must be > 0, got {self.e_scale!r}")
+        for name in ("e_scale", "diverged_rms"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"TuneLoss.{name} must be > 0, got {getattr(self, name)!r}")
         if self.bound and kind == "pid":
             raise ValueError("TuneLoss.bound applies to the ARC family only (PID has no Theorem 1 bound)")
 
@@ -201,7 +206,9 @@ class TuneLoss(NamedTuple):
 
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
         """{name: scalar} of the loss's parts; "total" is their sum."""
-        out = {"error": self.reduce(m.rms_e) / self.e_scale}
+        diverged = (m.status & int(Status.DIVERGED)) != 0
+        rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), m.rms_e)
+        out = {"error": self.reduce(rms_e) / self.e_scale}
         if self.effort:
             out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
         if self.saturation:
@@ -275,7 +282,7 @@ class BackOff(NamedTuple):
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
-             u_limit: float = 0.03, **run_batch_kw) -> BackOff:
+             u_limit: float = 0.03, unstable: str = "none", **run_batch_kw) -> BackOff:
     """Step back from the tuned point toward the start until a validation batch holds.
 
     A finite training batch cannot reveal the rare case that the tuned gains
@@ -283,20 +290,32 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     ``cases`` (a validation batch disjoint from any held-out one) with the
     gains at p0 + s (p - p0) in the tuning space and returns the first with no
     DIVERGED case and max |u| <= u_limit.  ``fraction`` is None (and ``gains``
-    the starting gains) if none qualifies.  Keywords go to
-    :func:`~ehs_jax.run_batch` (scenario, t_final, dt, ...).
+    the starting gains) if none qualifies.  ``unstable="start"`` tolerates as
+    many DIVERGED validation cases as the starting gains have (a baseline
+    that already fails on some plants), evaluated first and listed in
+    ``tried`` as fraction 0.  Keywords go to :func:`~ehs_jax.run_batch`
+    (scenario, t_final, dt, ...).
     """
+    if unstable not in ("none", "start"):
+        raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
     from .batch import run_batch
 
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
-    tried = []
-    for s in fractions:
+    tried, allowed = [], 0
+    controller = "pid" if space.kind == "pid" else "arc"
+
+    def validate(s):
         gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
-        res = run_batch(cases, "pid" if space.kind == "pid" else "arc", gains=gains, u_limit=u_limit, **run_batch_kw)
-        summary = heldout_summary(res.metrics)
-        tried.append({"fraction": float(s), **summary})
-        if summary["n_unstable"] == 0 and summary["max_u"] is not None and summary["max_u"] <= u_limit:
+        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run_batch_kw)
+        tried.append({"fraction": float(s), **heldout_summary(res.metrics)})
+        return gains, tried[-1]
+
+    if unstable == "start":
+        allowed = validate(0.0)[1]["n_unstable"]
+    for s in fractions:
+        gains, summary = validate(s)
+        if summary["n_unstable"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit:
             return BackOff(gains, float(s), tried)
     return BackOff(base, None, tried)
 
@@ -416,7 +435,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), learning_rate: float = 0.1, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "forward",
-         max_backtracks: int = 6, t_final: float | None = None, dt: float | None = None,
+         max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, dt: float | None = None,
          t_settle: float | None = None, u_limit: float = 0.03, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
          progress: bool = True) -> TuneResult:
@@ -444,6 +463,9 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         (checkpointed scan, memory bounded in the horizon).
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
+      max_diverged: a trial whose batch has more DIVERGED cases than this is
+        rejected (default 0; a baseline that already diverges on some plants
+        at its starting gains needs a tolerance to move at all).
       devices: the batch is sharded over these (default all local devices
         that divide batch_size).
       checkpoint_path: an .npz file written atomically every
@@ -456,6 +478,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       ValueError: for a bad option or a checkpoint of another configuration.
     """
     _check(n_steps, batch_size, gradient, checkpoint_every)
+    if not isinstance(max_diverged, int) or max_diverged < 0:
+        raise ValueError(f"max_diverged must be an int >= 0, got {max_diverged!r}")
     setup = default_benchmark() if setup is None else setup
     space = gain_space(controller) if space is None else space
     if (space.kind == "pid") != (controller == "pid"):
@@ -482,6 +506,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
 
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
                      scenario, base)
+    config["max_diverged"] = max_diverged
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)
@@ -493,7 +518,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     bar.update(min(state.step, n_steps))
     while state.step < n_steps:
         state = _tune_step(state, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
-                           max_backtracks)
+                           max_backtracks, max_diverged)
         state.log["wall_s"] = time.perf_counter() - start
         last = state.log["loss"][-1]
         bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
@@ -520,12 +545,12 @@ def _project_flat(flat, space: GainSpace, unravel):
 
 
 def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
-               max_backtracks) -> _State:
+               max_backtracks, max_diverged) -> _State:
     """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack."""
     trial = _project_flat(state.p + state.scale * state.update, space, unravel)
     cases = jax.device_put(sampler(jax.random.fold_in(key, state.step), batch_size), shard)
     value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, cases))
-    ok = np.isfinite(value) and bool(np.all(np.isfinite(grad))) and int(n_diverged) == 0
+    ok = np.isfinite(value) and bool(np.all(np.isfinite(grad))) and int(n_diverged) <= max_diverged
     log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()} if isinstance(v, dict) else v)
            for k, v in state.log.items()}
     log["accepted"].append(bool(ok))

@@ -65,8 +65,12 @@ def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
 
 
 def _tune_one(controller, args, key, out: Path):
+    # The default PID diverges on ~8 % of the plants (measured), so a zero-tolerance
+    # rule would reject nearly every PID step: PID may keep up to a quarter of a
+    # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
+    max_diverged = args.cases // 4 if controller == "pid" else 0
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
-                   t_final=args.t_final,
+                   t_final=args.t_final, max_diverged=max_diverged,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
                    resume=args.resume, progress=True)
@@ -113,7 +117,7 @@ def main() -> None:
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
-    ap.add_argument("--peak", type=float, default=0.0, help="weight of the batch's worst peak |u| over u_max")
+    ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the safety back-off")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
     ap.add_argument("--checkpoint-every", type=int, default=2)
@@ -137,6 +141,7 @@ def main() -> None:
         print(f"{controller.upper()}: back-off on {validation.n} validation cases ({res.n_rejected} rejected steps, "
               f"{res.wall_s:.0f} s)")
         bo = ej.back_off(res, validation, fractions=FRACTIONS, u_limit=U_MAX, scenario=ej.TUNING,
+                         unstable="start" if controller == "pid" else "none",
                          t_final=args.t_final, progress=True)
         for t in bo.tried:
             print(f"  fraction {t['fraction']:.2f}: unstable {t['n_unstable']}/{t['n']}, over stable cases "

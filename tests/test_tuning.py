@@ -58,6 +58,10 @@ def test_bad_tuning_configuration_is_refused(gains):
         ej.tune(jax.random.key(0), gradient="sideways")
     with pytest.raises(ValueError, match="space is for"):
         ej.tune(jax.random.key(0), "pid", space=ej.gain_space("arc"))
+    with pytest.raises(ValueError, match="max_diverged"):
+        ej.tune(jax.random.key(0), max_diverged=-1)
+    with pytest.raises(ValueError, match="diverged_rms"):
+        ej.TuneLoss(diverged_rms=0.0).validate("arc")
 
 
 def test_loss_reductions_and_terms(gains):
@@ -179,6 +183,34 @@ def test_heldout_summary_counts_unstable_cases():
     assert s["mean_rms_e"] == pytest.approx(2e-6) and s["max_u"] == pytest.approx(3e-6)
 
 
+def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
+    loss = ej.TuneLoss(saturation=0.0, diverged_rms=1e-3)
+    status = jnp.array([0, int(ej.Status.DIVERGED)], jnp.int32)
+
+    def error(rms):
+        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(8)), status=status)._replace(rms_e=rms)
+        return loss.terms(m, gains, gains, 0.03)["error"]
+
+    rms = jnp.array([2e-6, 5.0])
+    assert float(error(rms)) == pytest.approx((2e-6 + 1e-3) / 2 / 1e-6)
+    np.testing.assert_array_equal(jax.grad(error)(rms), [0.5 / 1e-6, 0.0])
+
+
+def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
+    # _tune_step's decision alone, on a stub gradient that reports one diverged case
+    space = ej.gain_space("arc", params=("kp", "k2"))
+    flat, unravel = ravel_pytree(space.encode(gains))
+    opt = tuning.optax.sgd(0.1)
+    stub = lambda trial, cases: (jnp.log(2.0), jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1))  # noqa: E731
+    state = tuning._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
+                          {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
+    args = (stub, opt, space, unravel, lambda key, n: jnp.zeros(n), jax.random.key(0), 2, None, 6)
+    strict, tolerant = (tuning._tune_step(state, *args, m) for m in (0, 1))
+    assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
+    assert tolerant.log["accepted"] == [True] and tolerant.log["loss"] == [pytest.approx(2.0)]
+    np.testing.assert_allclose(tolerant.update, -0.1 * np.ones(2))
+
+
 def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     res = ej.tune(jax.random.key(7), "arc", n_steps=2, learning_rate=0.05, **TUNE)
     val = ej.tuning_cases(jax.random.key(8), 2)
@@ -196,3 +228,8 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert none.fraction is None and [t["fraction"] for t in none.tried] == [1.0, 0.5]
     assert all(t["max_u"] > 1e-9 for t in none.tried)
     assert ej.gains_to_dict(none.gains) == ej.gains_to_dict(res.initial_gains)
+    # a baseline's own failures: the start is evaluated first and sets the tolerance
+    start = ej.back_off(res, val, fractions=(1.0,), u_limit=1.0, unstable="start", **kw)
+    assert [t["fraction"] for t in start.tried] == [0.0, 1.0] and start.fraction == 1.0
+    with pytest.raises(ValueError, match="unstable"):
+        ej.back_off(res, val, unstable="some", **kw)
