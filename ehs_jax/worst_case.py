@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _case_dyn, prepare_batch
@@ -30,7 +31,8 @@ from .benchmark import Benchmark, default_benchmark
 from .cases import Cases
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
-from .simulate import Status, _run
+from .arc import ARCConfig
+from .simulate import Status, _run, resolve_controller
 
 __all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
 
@@ -123,73 +125,140 @@ def _rms(st, init, dyn, box, setup, q_one):
     return metrics.rms_e, metrics.status
 
 
-def _forward_impl(st, init, dyn, box, setup, q):
-    return jax.vmap(lambda x: _rms(st, init, dyn, box, setup, x))(q)
+def _with_config(dyn, config):
+    return dyn if config is None else dyn._replace(config=config)  # None: PID, no config
 
 
-def _value_and_grad_impl(st, init, dyn, box, setup, q):
-    def one(q_one):
+def _forward_impl(st, init, dyn, configs, box, setup, q):
+    """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c]."""
+    def family(config, q_c):
+        d = _with_config(dyn, config)
+        return jax.vmap(lambda x: _rms(st, init, d, box, setup, x))(q_c)
+
+    return jax.vmap(family)(configs, q)
+
+
+def _value_and_grad_impl(st, init, dyn, configs, box, setup, q):
+    """(n_c, n, 6) points -> (rms_e (n_c, n), status (n_c, n), d rms_e / d q (n_c, n, 6)), forward mode."""
+    def one(d, q_one):
         eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
         value, tangent, status = jax.vmap(
-            lambda t: jax.jvp(lambda x: _rms(st, init, dyn, box, setup, x), (q_one,), (t,), has_aux=True),
+            lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
             out_axes=(None, 0, None))(eye)
         return value, status, tangent
 
-    return jax.vmap(one)(q)
+    def family(config, q_c):
+        d = _with_config(dyn, config)
+        return jax.vmap(lambda x: one(d, x))(q_c)
+
+    return jax.vmap(family)(configs, q)
 
 
 # Module-level, with only the loop's structure static: the ARC family (ARC, DRC,
-# AC, nominal differ in traced weights) shares one compilation per scenario.
+# AC, nominal differ in traced weights) shares one compilation per scenario, and
+# several of them are searched at once along a leading controller axis.
 _forward = jax.jit(_forward_impl, static_argnums=(0, 1))
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
 
 
-def _objective_fns(st, init, dyn, box, setup):
-    """(q -> (rms_e, status), q -> (rms_e, status, d rms_e / d q)) over a batch of unit-box points."""
-    args = (st, init, dyn, box, setup)
-    return functools.partial(_forward, *args), functools.partial(_value_and_grad, *args)
+def _objective_fns(st, init, dyn, box, setup, configs=None):
+    """(q -> (rms_e, status), q -> (rms_e, status, d rms_e / d q)) over (n, 6) unit-box points.
+
+    With ``configs`` (a stacked :class:`~ehs_jax.ARCConfig`, leading axis n_c)
+    both take and return a leading controller axis: q (n_c, n, 6).
+    """
+    if configs is not None:
+        args = (st, init, dyn, configs, box, setup)
+        return functools.partial(_forward, *args), functools.partial(_value_and_grad, *args)
+    # the loop's own controller on a controller axis of length 1 (PID: none to vmap)
+    own = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], dyn.config)
+    args = (st, init, dyn, own, box, setup)
+    squeeze = functools.partial(jax.tree_util.tree_map, lambda a: a[0])
+    return (lambda q: squeeze(_forward(*args, q[None])), lambda q: squeeze(_value_and_grad(*args, q[None])))
 
 
 def _stable(status):
     return (np.asarray(status) & int(Status.DIVERGED)) == 0
 
 
+def _lanes(q: Array, devices) -> Array:
+    """q with its start axis (axis 1) sharded over the devices that divide it (one device: as is)."""
+    devices = list(devices)
+    while q.shape[1] % len(devices):
+        devices = devices[:-1]
+    if len(devices) == 1:
+        return q
+    mesh = Mesh(np.array(devices), ("cases",))
+    return jax.device_put(q, NamedSharding(mesh, PartitionSpec(None, "cases")))
+
+
+def _family(controllers) -> tuple[list, Any]:
+    """(names, stacked ARCConfig or None for PID) of the controllers searched together."""
+    single = isinstance(controllers, (str, ARCConfig))
+    items = [controllers] if single else list(controllers)
+    if not items:
+        raise ValueError("controller: give at least one controller")
+    laws = [resolve_controller(c) for c in items]
+    names = [c if isinstance(c, str) else repr(c) for c in items]
+    if any(law == "pid" for law in laws):
+        if len(laws) > 1:
+            raise ValueError("PID has its own loop structure: search it alone, not with the ARC family")
+        return names, None
+    if len(set(names)) != len(names):
+        raise ValueError(f"controllers searched together must differ, got {names}")
+    configs = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x, jnp.result_type(float)) for x in a]), *laws)
+    return names, configs
+
+
 def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
                       learning_rate: float = 0.05, gains=None, setup: Benchmark | None = None,
                       scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
-                      box: SearchBox | None = None, progress: bool = False) -> WorstCase:
+                      box: SearchBox | None = None, devices=None, progress: bool = False):
     """Search the uncertainty box for the case of largest rms tracking error.
 
     Args:
       key: PRNG key (starts and the random baseline).
-      controller, gains, setup, scenario, t_final, t_settle: as in :func:`ehs_jax.run_batch`.
+      controller: one controller (name or :class:`~ehs_jax.ARCConfig`), or a
+        sequence of ARC-family controllers searched together in one compiled
+        program (same starts, same random baseline, one leading controller
+        axis: far cheaper than one search each, because a few lanes cost
+        nearly as much as many).  PID is searched alone.
+      gains, setup, scenario, t_final, t_settle: as in :func:`ehs_jax.run_batch`
+        (gains shared by every controller of a sequence).
       n_starts: random starts ascended at once.  n_iters: ascent steps.
       learning_rate: Adam step in unit-box coordinates.
       box: :class:`SearchBox` (default: Omega_theta and a tone amplitude that
         keeps |d~| <= delta_d including the friction mismatch).
+      devices: the starts are sharded over these (default all local devices
+        that divide n_starts).
     Returns:
-      :class:`WorstCase`.  A start that diverges counts as the worst case
-      (status DIVERGED); its gradient is not used.
+      :class:`WorstCase` for one controller; {name: :class:`WorstCase`} for a
+      sequence (search_s and random_s are then the joint wall times).  A start
+      that diverges counts as the worst case (status DIVERGED); its gradient is not used.
     """
     for name, value in (("n_starts", n_starts), ("n_iters", n_iters)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
+    names, configs = _family(controller)
+    n_c = len(names)
     setup = default_benchmark() if setup is None else setup
     box = _default_box(setup) if box is None else box
+    devices = jax.local_devices() if devices is None else devices
     k_start, k_random = jax.random.split(key)
     dtype = jnp.result_type(float)
-    q = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
-    st, init, dyn = prepare_batch(cases_from_unit(q, box, setup), controller, gains=gains, setup=setup,
-                                  scenario=scenario, t_final=t_final, t_settle=t_settle)
-    forward, value_and_grad = _objective_fns(st, init, dyn, box, setup)
+    q0 = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
+    st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), names[0] if configs is None else "arc",
+                                  gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle)
+    args = (st, init, dyn, configs, box, setup)
+    q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
 
     opt = optax.adam(learning_rate)
     opt_state = opt.init(q)
     history, statuses, points = [], [], []
     start = time.perf_counter()
-    bar = progress_bar(n_iters + 1, "worst-case search", progress)
+    bar = progress_bar(n_iters + 1, f"worst-case search {'+'.join(names)}", progress)
     for it in range(n_iters + 1):
-        value, status, grad = value_and_grad(q)
+        value, status, grad = _value_and_grad(*args, q)
         value, status = np.asarray(value), np.asarray(status)
         history.append(value)
         statuses.append(status)
@@ -198,7 +267,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
         bar.update(1)
         if it == n_iters:
             break
-        usable = jnp.isfinite(grad) & jnp.asarray(_stable(status))[:, None]
+        usable = jnp.isfinite(grad) & jnp.asarray(_stable(status))[..., None]
         ascent = jnp.where(usable, -grad, 0.0)  # optax minimises; Adam is invariant to the scale
         with jax.numpy_dtype_promotion("standard"):  # optax mixes Python floats and int32 counts
             updates, opt_state = opt.update(ascent, opt_state, q)
@@ -209,10 +278,18 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     n_random = n_starts * (n_iters + 1)
     start = time.perf_counter()
     q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
-    random_rms, random_status = (np.asarray(a) for a in forward(q_random))
+    random_rms, random_status = (np.asarray(a) for a in
+                                 _forward(*args, _lanes(jnp.broadcast_to(q_random, (n_c,) + q_random.shape), devices)))
     random_s = time.perf_counter() - start
 
-    hist, stat, pts = np.stack(history), np.stack(statuses), np.stack(points)
+    hist, stat, pts = np.stack(history, axis=1), np.stack(statuses, axis=1), np.stack(points, axis=1)
+    results = {name: _result(hist[c], stat[c], pts[c], random_rms[c], random_status[c], box, n_random,
+                             search_s, random_s) for c, name in enumerate(names)}
+    return results if not isinstance(controller, (str, ARCConfig)) else results[names[0]]
+
+
+def _result(hist, stat, pts, random_rms, random_status, box, n_random, search_s, random_s) -> WorstCase:
+    """One controller's WorstCase from its (n_iters + 1, n_starts) history."""
     score = np.where(_stable(stat), hist, np.inf)  # a divergence is the worst case there is
     i, j = np.unravel_index(np.argmax(np.nan_to_num(score, nan=-np.inf)), score.shape)
     best_q = pts[i, j]

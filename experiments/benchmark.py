@@ -1,23 +1,36 @@
-"""Throughput of batched simulation and of the tuning gradient, on this machine.
+"""Throughput of batched simulation and of the tuning gradient, against peers and the machine's peak.
 
     python experiments/benchmark.py [--quick] [--out results/benchmark]
 
-Measures, in one process and float64:
-  * the machine's peak: a large float64 matmul (NumPy), in GFLOP/s;
+Measures, in one process and float64, on every local device (the CPU cores
+as XLA host devices):
+  * the machine's peak: a large float64 matmul (NumPy and JAX), in GFLOP/s;
+  * the flops of one closed-loop evaluation (XLA cost_analysis of the
+    right-hand side: plant + ARC law + filter) and of one RK4 case-step;
   * forward simulation: ARC (reduced valve, continuous control) through
-    ``ej.run_batch`` over all local devices, in case-steps/s, and its compile time;
+    ``ej.run_batch``, in case-steps/s, its compile time, and the fraction of
+    the peak flop rate it reaches;
+  * scaling: wall time against cases and against steps, and the compiled
+    program's temporary memory against steps (metrics only: constant);
   * the gradient of the tuning loss with respect to all tuning parameters, by
     forward mode (one jvp per parameter, batched) and by checkpointed reverse
-    mode, against the primal loss on the same cases, in case-steps/s.
+    mode, against the primal loss, in case-steps/s; and the compiled memory
+    of both at 1024 cases x 50,000 steps;
+  * peers on the same cases, step and horizon (experiments/peers.py): diffrax
+    (``diffeqsolve``, classical RK4, fixed step, vmap over cases, sharded the
+    same way) and SciPy ``solve_ivp`` (LSODA, RK45) per case on the same
+    jitted right-hand side.  Their final errors are checked against ehs_jax's.
 Medians of --repeats runs after one warm-up (compile) run.  Writes
-OUT/benchmark.json.  Timing lives here, never in the tests.
+OUT/benchmark.json and prints a table.  Timing lives here, never in the tests.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -27,11 +40,29 @@ N_DEVICES = ej.use_host_devices()
 ej.enable_x64()
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from ehs_jax import tuning  # noqa: E402
+from ehs_jax import batch, tuning  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
+from ehs_jax.simulate import _bind  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import peers  # noqa: E402
+
+# (full, quick) sizes: (cases, t_final [s]); dt = 2e-5 s throughout
+SIZES = {
+    "forward": ((4096, 0.1), (256, 0.02)),
+    "cases_scaling": (((256, 1024, 4096), 0.05), ((64, 256), 0.01)),
+    "steps_scaling": ((1024, (0.025, 0.05, 0.1)), (64, (0.01, 0.02))),
+    "memory_steps": ((1000, 10_000, 50_000), (100, 1000)),
+    "gradients": ((16, 0.1), (4, 0.01)),
+    "gradient_memory": ((1024, 50_000), None),
+    "diffrax": ((1024, 0.05), (64, 0.01)),
+    "scipy": ((4, 0.05), (1, 0.005)),
+}
 
 
 def _timed(fn, repeats: int) -> dict:
@@ -43,49 +74,181 @@ def _timed(fn, repeats: int) -> dict:
         start = time.perf_counter()
         jax.block_until_ready(fn())
         runs.append(time.perf_counter() - start)
-    return {"first_s": first, "median_s": statistics.median(runs), "runs_s": runs}
+    median = statistics.median(runs)
+    return {"first_s": first, "median_s": median, "runs_s": runs, "compile_s": max(first - median, 0.0)}
 
 
-def peak_gflops(n: int = 2048, repeats: int = 3) -> float:
+def _sharded(tree, n: int):
+    devices = jax.local_devices()[:max(d for d in range(1, N_DEVICES + 1) if n % d == 0)]
+    return jax.device_put(tree, NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases")))
+
+
+def peak(repeats: int, n: int) -> dict:
     a = np.random.default_rng(0).standard_normal((n, n))
-    t = _timed(lambda: a @ a, repeats)["median_s"]
-    return 2 * n ** 3 / t / 1e9
+    numpy_s = _timed(lambda: a @ a, repeats)["median_s"]
+    b = jnp.asarray(a)
+    mm = jax.jit(lambda x: x @ x)
+    jax_s = _timed(lambda: mm(b), repeats)["median_s"]
+    return {"n": n, "numpy_gflops": 2 * n ** 3 / numpy_s / 1e9, "jax_gflops": 2 * n ** 3 / jax_s / 1e9}
 
 
-def forward(n_cases: int, t_final: float, repeats: int) -> dict:
+def _cost(fn, *args) -> dict:
+    c = jax.jit(fn).lower(*args).compile().cost_analysis()
+    c = c[0] if isinstance(c, list) else c
+    return {"flops": float(c.get("flops", np.nan)), "transcendentals": float(c.get("transcendentals", np.nan))}
+
+
+def flop_count() -> dict:
+    """Flops of one right-hand side and of one RK4 step of case 0 (XLA's cost_analysis).
+
+    cost_analysis counts a loop body once, and RK4's four stages are a scan
+    over one traced stage, so a case-step costs 4 x rhs + the step's own rest.
+    """
+    cases = ej.sample_cases(jax.random.key(0), 1)
+    st, init, dyn = batch.prepare_batch(cases, "arc", t_final=0.01)
+    loop, s0 = _bind(st, batch._case_dyn(st, dyn, cases.case(0)), init)
+    rhs = _cost(lambda s: loop.rhs(0.01, s)[0], s0)
+    step = _cost(lambda s: loop.step(s, 3)[0], s0)
+    per_step = 4 * rhs["flops"] + (step["flops"] - rhs["flops"])
+    return {"rhs": rhs, "step_body": step, "flops_per_case_step": per_step}
+
+
+def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float) -> dict:
     cases = ej.sample_cases(jax.random.key(0), n_cases)
-    setup = ej.default_benchmark()
-    steps = round(t_final / setup.dt)
+    steps = round(t_final / 2e-5)
     t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics, repeats)
-    return {"cases": n_cases, "steps": steps, **t, "case_steps_per_s": n_cases * steps / t["median_s"],
-            "compile_s": t["first_s"] - t["median_s"]}
+    rate = n_cases * steps / t["median_s"]
+    return {"cases": n_cases, "steps": steps, **t, "case_steps_per_s": rate,
+            "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops}
 
 
-def gradients(n_cases: int, t_final: float, repeats: int) -> dict:
+def cases_scaling(ns, t_final: float, repeats: int) -> list:
+    out = []
+    for n in ns:
+        cases = ej.sample_cases(jax.random.key(0), n)
+        t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
+        out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
+    return out
+
+
+def steps_scaling(n: int, horizons, repeats: int) -> list:
+    cases = ej.sample_cases(jax.random.key(0), n)
+    out = []
+    for t_final in horizons:
+        t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
+        out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
+    return out
+
+
+def _memory(compiled) -> dict:
+    m = compiled.memory_analysis()
+    if m is None:
+        return {}
+    return {k: int(getattr(m, k)) for k in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes")
+            if hasattr(m, k)}
+
+
+def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
+    """Compiled temporary memory of the metric-only batch program for n_cases (no run)."""
+    cases = _sharded(ej.sample_cases(jax.random.key(0), n_cases), n_cases)
+    out = []
+    for steps in step_counts:
+        st, init, dyn = batch.prepare_batch(cases, "arc", t_final=steps * 2e-5)
+        compiled = batch._batch_jit.lower(st, init, dyn, cases).compile()
+        out.append({"cases": n_cases, "steps": steps, **_memory(compiled)})
+    return out
+
+
+def _gradient_fns(cases, t_final: float):
     setup = ej.default_benchmark()
-    cases = ej.tuning_cases(jax.random.key(1), n_cases)
-    mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:max(d for d in range(1, N_DEVICES + 1)
-                                                                if n_cases % d == 0)]), ("cases",))
-    cases = jax.device_put(cases, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("cases")))
     space, loss = ej.gain_space("arc"), ej.TuneLoss()
     flat, _ = ravel_pytree(space.encode(setup.gains))
-    steps = round(t_final / setup.dt)
-    out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
+    fns = {}
     for mode in ("primal", "forward", "reverse"):
         st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=ej.TUNING, t_final=t_final,
                                          u_limit=0.03, check_dt=False, checkpoint=mode == "reverse",
                                          partials="dense" if mode == "reverse" else "sparse")
         if mode == "primal":
-            fn = jax.jit(lambda x, c, st=st, init=init, dyn=dyn:
-                         tuning._loss_fn(st, init, space, loss, dyn, setup.gains, x, c)[0])
+            fns[mode] = jax.jit(lambda x, c, st=st, init=init, dyn=dyn:
+                                tuning._loss_fn(st, init, space, loss, dyn, setup.gains, x, c)[0])
         else:
-            fn = lambda x, c, st=st, init=init, dyn=dyn, mode=mode: tuning._value_and_grad(  # noqa: E731
-                st, init, space, loss, mode, dyn, setup.gains, x, c)
-        t = _timed(lambda: fn(flat, cases), repeats)
-        out[mode] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"], "compile_s": t["first_s"] - t["median_s"]}
+            fns[mode] = (lambda x, c, st=st, init=init, dyn=dyn, mode=mode:  # noqa: E731
+                         tuning._value_and_grad(st, init, space, loss, mode, dyn, setup.gains, x, c))
+        fns[mode + "_args"] = (st, init, dyn)
+    return flat, fns, space, loss, setup
+
+
+def gradients(n_cases: int, t_final: float, repeats: int) -> dict:
+    cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
+    flat, fns, *_ = _gradient_fns(cases, t_final)
+    steps = round(t_final / 2e-5)
+    out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
+    for mode in ("primal", "forward", "reverse"):
+        t = _timed(lambda: fns[mode](flat, cases), repeats)
+        out[mode] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
     for mode in ("forward", "reverse"):
         out[mode]["cost_vs_primal"] = out[mode]["median_s"] / out["primal"]["median_s"]
     return out
+
+
+def gradient_memory(n_cases: int, steps: int) -> dict:
+    """Compiled memory of forward- and reverse-mode tuning gradients at n_cases x steps (compiled, not run)."""
+    cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
+    flat, fns, space, loss, setup = _gradient_fns(cases, steps * 2e-5)
+    out = {"cases": n_cases, "steps": steps}
+    for mode in ("forward", "reverse"):
+        st, init, dyn = fns[mode + "_args"]
+        compiled = tuning._value_and_grad.lower(st, init, space, loss, mode, dyn, setup.gains, flat, cases).compile()
+        out[mode] = _memory(compiled)
+    return out
+
+
+def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
+    setup = ej.default_benchmark()
+    cases = ej.sample_cases(jax.random.key(2), n_cases)
+    steps = round(t_final / setup.dt)
+    ours = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics, repeats)
+    final_e = np.asarray(ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics.final_e)
+    run = peers.diffrax_batch(_sharded(cases, n_cases), setup, t_final)
+    theirs = _timed(run, repeats)
+    err = np.asarray(run())
+    return {"cases": n_cases, "steps": steps,
+            "ehs_jax": {**ours, "case_steps_per_s": n_cases * steps / ours["median_s"]},
+            "diffrax": {**theirs, "case_steps_per_s": n_cases * steps / theirs["median_s"]},
+            "max_rel_diff_final_e": float(np.max(np.abs(err - final_e) / np.maximum(np.abs(final_e), 1e-300))),
+            "ratio_ehs_jax_over_diffrax": theirs["median_s"] / ours["median_s"]}
+
+
+def peer_scipy(n_cases: int, t_final: float) -> dict:
+    setup = ej.default_benchmark()
+    cases = ej.sample_cases(jax.random.key(2), n_cases)
+    final_e = np.asarray(ej.run_batch(cases, "arc", t_final=t_final).metrics.final_e)
+    steps = round(t_final / setup.dt)
+    out = {"cases": n_cases, "steps_equivalent": steps, "rtol": 1e-8, "atol": 1e-12}
+    for method in ("LSODA", "RK45"):
+        times, err, nfev = peers.scipy_cases(cases, setup, t_final, method)
+        per_case = float(np.median(times))
+        out[method] = {"median_s_per_case": per_case, "cases_per_s": 1.0 / per_case,
+                       "case_steps_per_s_equivalent": steps / per_case, "rhs_calls_median": float(np.median(nfev)),
+                       "max_rel_diff_final_e": float(np.nanmax(np.abs(err - final_e) / np.abs(final_e)))}
+    return out
+
+
+def _print_table(r: dict) -> None:
+    f = r["forward"]
+    rows = [("ehs_jax run_batch (ARC, metrics)", f"{f['cases']} x {f['steps']}", f["case_steps_per_s"], 1.0)]
+    d = r["peers"]["diffrax"]
+    rows.append(("ehs_jax run_batch, peer sizes", f"{d['cases']} x {d['steps']}", d["ehs_jax"]["case_steps_per_s"], 1.0))
+    rows.append(("diffrax diffeqsolve RK4 + vmap", f"{d['cases']} x {d['steps']}", d["diffrax"]["case_steps_per_s"],
+                 d["diffrax"]["case_steps_per_s"] / d["ehs_jax"]["case_steps_per_s"]))
+    s = r["peers"]["scipy"]
+    for method in ("LSODA", "RK45"):
+        rows.append((f"SciPy solve_ivp {method} (per case)", f"{s['cases']} x {s['steps_equivalent']}",
+                     s[method]["case_steps_per_s_equivalent"],
+                     s[method]["case_steps_per_s_equivalent"] / d["ehs_jax"]["case_steps_per_s"]))
+    print(f"\n{'':40s} {'cases x steps':>14s} {'case-steps/s':>13s} {'vs ehs_jax':>10s}")
+    for name, size, rate, ratio in rows:
+        print(f"{name:40s} {size:>14s} {rate:13.3g} {ratio:10.3g}")
 
 
 def main() -> None:
@@ -94,21 +257,40 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("results/benchmark"))
     args = ap.parse_args()
-    fwd = (256, 0.02) if args.quick else (4096, 0.1)
-    grad = (4, 0.01) if args.quick else (16, 0.1)
-    report = {"machine": {"processor": platform.processor() or platform.machine(), "devices": N_DEVICES,
-                          "jax": jax.__version__, "numpy": np.__version__},
-              "quick": args.quick, "repeats": args.repeats, "peak_gflops_float64_matmul": peak_gflops()}
-    print(f"peak (float64 matmul): {report['peak_gflops_float64_matmul']:.1f} GFLOP/s")
-    report["forward"] = forward(*fwd, args.repeats)
-    f = report["forward"]
-    print(f"forward ARC, {f['cases']} cases x {f['steps']} steps: {f['case_steps_per_s']:.3g} case-steps/s "
-          f"(compile {f['compile_s']:.1f} s)")
-    report["gradients"] = g = gradients(*grad, args.repeats)
+    q = int(args.quick)
+    size = {k: v[q] for k, v in SIZES.items()}
+    report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                          "devices": N_DEVICES, "jax": jax.__version__, "numpy": np.__version__},
+              "quick": args.quick, "repeats": args.repeats, "dtype": "float64", "dt": 2e-5}
+    report["peak"] = pk = peak(args.repeats, 512 if q else 2048)
+    peak_gflops = max(pk["numpy_gflops"], pk["jax_gflops"])
+    print(f"peak float64 matmul: NumPy {pk['numpy_gflops']:.1f}, JAX {pk['jax_gflops']:.1f} GFLOP/s")
+    report["flops"] = fl = flop_count()
+    print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}")
+    report["forward"] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"], peak_gflops)
+    print(f"forward ARC {f['cases']} cases x {f['steps']} steps: {f['case_steps_per_s']:.3g} case-steps/s, "
+          f"{f['gflops']:.1f} GFLOP/s = {100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s)")
+    report["scaling"] = {"cases": cases_scaling(*size["cases_scaling"], args.repeats),
+                         "steps": steps_scaling(*size["steps_scaling"], args.repeats),
+                         "memory_vs_steps": memory_vs_steps(size["memory_steps"])}
+    for row in report["scaling"]["cases"] + report["scaling"]["steps"]:
+        print(f"  {row['cases']:5d} cases x {row['steps']:6d} steps: {row['median_s']:.3f} s")
+    for row in report["scaling"]["memory_vs_steps"]:
+        print(f"  memory {row['cases']} cases x {row['steps']} steps: temp {row.get('temp_size_in_bytes', 0) / 2**20:.1f} MiB")
+    report["gradients"] = g = gradients(*size["gradients"], args.repeats)
     for mode in ("primal", "forward", "reverse"):
         extra = f", {g[mode]['cost_vs_primal']:.1f}x primal" if mode != "primal" else ""
         print(f"tuning loss {mode:8s} ({g['parameters']} parameters): {g[mode]['case_steps_per_s']:.3g} case-steps/s"
               f"{extra} (compile {g[mode]['compile_s']:.1f} s)")
+    if size["gradient_memory"]:
+        report["gradient_memory"] = gm = gradient_memory(*size["gradient_memory"])
+        for mode in ("forward", "reverse"):
+            print(f"gradient memory {gm['cases']} x {gm['steps']} {mode}: "
+                  f"temp {gm[mode].get('temp_size_in_bytes', 0) / 2**30:.2f} GiB")
+    report["peers"] = {"diffrax": peer_diffrax(*size["diffrax"], args.repeats), "scipy": peer_scipy(*size["scipy"]),
+                       "numpy_rk4": "left out: the law's partials come from JAX autodiff; a NumPy peer would need "
+                                    "them derived by hand (a second implementation of the law)"}
+    _print_table(report)
     write_json_atomic(args.out / "benchmark.json", report)
     print(f"wrote {args.out / 'benchmark.json'}")
 

@@ -9,8 +9,9 @@ Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
 The same N cases (``ej.sample_cases``: theta over Omega_theta, mixed constant /
 sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
 each controller and scenario it also runs the worst-case search (projected
-gradient ascent, ``ej.worst_case_search``) and random sampling at the same
-number of simulations.  Writes OUT/robustness.json and OUT/*.png.
+gradient ascent, ``ej.worst_case_search``; the ARC family in one joint search
+from the same starts, PID alone) and random sampling at the same number of
+simulations.  Writes OUT/robustness.json and OUT/*.png.
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ def _save_every(t_final: float, scenario: ej.Scenario, dt: float, points: int = 
     while n % every:
         every -= 1
     return every
+
+
+def _search_groups(controllers) -> list[list[str]]:
+    """The ARC family searched together in one compiled program (same starts), PID alone."""
+    family = [c for c in controllers if c != "pid"]
+    return [g for g in (family, ["pid"] if "pid" in controllers else []) if g]
 
 
 def _table(name: str, rows: dict) -> None:
@@ -113,6 +120,7 @@ def main(argv=None) -> dict:
         "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
         "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
                               "optimizer": "optax.adam(0.05)",
+                              "groups": _search_groups(args.controllers), "same_starts_for_all": True,
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
         "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
@@ -127,16 +135,17 @@ def main(argv=None) -> dict:
             res = ej.run_batch(cases, c, setup=setup, scenario=scenario, t_final=args.t_final, t_settle=t_settle,
                                chunk_size=args.chunk, save_every=save_every, fields=("e", "u", "theta_hat", "V4"),
                                progress=True)
-            wc = None
-            if s_name in args.search_scenarios:
-                wc = ej.worst_case_search(jax.random.fold_in(key_search, CONTROLLERS.index(c)), c, setup=setup,
-                                          scenario=scenario, t_final=args.t_final, t_settle=t_settle,
-                                          n_starts=starts, n_iters=iters, progress=True).as_dict()
             summary = res.summary()
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
-                       "pressure_limit": summary["pressure_limit"], "worst_case": wc,
-                       "wall_s": res.wall_s}
+                       "pressure_limit": summary["pressure_limit"], "worst_case": None, "wall_s": res.wall_s}
             results[c] = res
+        if s_name in args.search_scenarios:
+            for group in _search_groups(args.controllers):
+                found = ej.worst_case_search(key_search, group, setup=setup, scenario=scenario,
+                                             t_final=args.t_final, t_settle=t_settle, n_starts=starts,
+                                             n_iters=iters, progress=True)
+                for c, wc in found.items():
+                    rows[c]["worst_case"] = wc.as_dict()
         report["scenarios"][s_name] = {"controllers": rows, "save_every": save_every}
         _table(s_name, rows)
         if {"arc", "drc"} <= set(results):

@@ -211,16 +211,20 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     from ehs_jax.batch import prepare_batch
 
     box = wc_mod._default_box(SETUP)
-    q = jax.random.uniform(jax.random.key(2), (2, 6), dtype=jnp.float64)
+    key = jax.random.key(4)
+    q = jax.random.uniform(jax.random.split(key)[0], (2, 6), dtype=jnp.float64)  # the search's own starts
     # Smooth (tanh) friction for the derivative check: with the Coulomb plant the
     # discrete map jumps wherever an RK4 stage's velocity changes sign, and a
     # central difference that straddles such a jump is not a derivative
     # (measured: 24 % off at h = 1e-5 on one start, exact at 1e-6), while AD
     # differentiates the piecewise-smooth map exactly.
     smooth = ej.MATCHED._replace(plant_friction="tanh")
-    st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
-                                  t_settle=T_SETTLE, scenario=smooth)
-    forward, value_and_grad = wc_mod._objective_fns(st, init, dyn, box, SETUP)
+    objective = {}
+    for c in ("arc", "drc"):
+        st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), c, setup=SETUP, t_final=T_FINAL,
+                                      t_settle=T_SETTLE, scenario=smooth)
+        objective[c] = wc_mod._objective_fns(st, init, dyn, box, SETUP)
+    forward, value_and_grad = objective["arc"]
     value, _, grad = value_and_grad(q)
     np.testing.assert_allclose(value, forward(q)[0], rtol=1e-12)
     for j in range(6):
@@ -229,8 +233,12 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
         fd = (forward(q + dq)[0] - forward(q - dq)[0]) / (2 * h)
         np.testing.assert_allclose(grad[:, j], fd, rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(value))))
 
-    w = ej.worst_case_search(jax.random.key(4), "arc", setup=SETUP, t_final=T_FINAL, t_settle=T_SETTLE,
-                             n_starts=2, n_iters=3, learning_rate=0.05)
+    # ARC and DRC searched together (one program, a controller axis) from the same starts
+    found = ej.worst_case_search(key, ["arc", "drc"], setup=SETUP, scenario=smooth, t_final=T_FINAL,
+                                 t_settle=T_SETTLE, n_starts=2, n_iters=3, learning_rate=0.05)
+    for c, w in found.items():
+        np.testing.assert_allclose(w.history[0], objective[c][0](q)[0], rtol=1e-12)
+    w = found["arc"]
     assert w.history.shape == (4, 2) and w.random_rms.shape == (8,) and w.n_simulations == 8
     assert np.all(np.diff(w.history.max(axis=1)) > 0)  # each ascent step raised the worst start
     assert w.rms_e == pytest.approx(float(w.history.max()))
@@ -238,3 +246,5 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     assert np.all(np.asarray(SETUP.bounds.contains(w.theta))) and 0 <= w.amplitude <= box.amplitude
     assert w.ratio == pytest.approx(w.rms_e / w.random_worst)
     json.dumps(w.as_dict(), allow_nan=False)
+    with pytest.raises(ValueError, match="PID has its own loop"):
+        ej.worst_case_search(key, ["arc", "pid"], t_final=T_FINAL)
