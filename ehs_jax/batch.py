@@ -135,8 +135,13 @@ def _case_dyn(st: _Static, dyn: _Dyn, case: Cases) -> _Dyn:
                         noise_key=case.noise_key if st.noisy else None)
 
 
+def _run_case(st: _Static, init: bool, dyn: _Dyn, case: Cases):
+    """(CaseMetrics, kept record) of one case (no leading axis): what every batched path vmaps."""
+    return _run(st, init, _case_dyn(st, dyn, case))
+
+
 def _batch_impl(st: _Static, init: bool, dyn: _Dyn, cases: Cases):
-    return jax.vmap(lambda c: _run(st, init, _case_dyn(st, dyn, c)))(cases)
+    return jax.vmap(lambda c: _run_case(st, init, dyn, c))(cases)
 
 
 _batch_jit = jax.jit(_batch_impl, static_argnums=(0, 1))

@@ -36,12 +36,12 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
-from .batch import Scenario, _case_dyn, prepare_batch
+from .batch import Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, sample_cases
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
-from .simulate import CaseMetrics, Status, _run, _with_fields
+from .simulate import CaseMetrics, Status, _with_fields
 
 __all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
@@ -368,7 +368,7 @@ def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases:
     _, unravel = ravel_pytree(space.encode(base))
     gains = space.decode(unravel(flat), base)
     d = dyn._replace(gains=gains)
-    metrics = jax.vmap(lambda c: _run(st, init, _case_dyn(st, d, c))[0])(cases)
+    metrics = jax.vmap(lambda c: _run_case(st, init, d, c)[0])(cases)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(((metrics.status & int(Status.DIVERGED)) != 0).astype(jnp.int32))
@@ -433,7 +433,7 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
 def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
-         loss: TuneLoss = TuneLoss(), learning_rate: float = 0.1, clip_norm: float = 1.0,
+         loss: TuneLoss = TuneLoss(), learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "forward",
          max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, dt: float | None = None,
          t_settle: float | None = None, u_limit: float = 0.03, devices=None,
@@ -455,9 +455,12 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       sampler: (key, n) -> :class:`~ehs_jax.Cases`; default :func:`tuning_cases`.
       space: :class:`GainSpace` (default :func:`gain_space` of the controller).
       loss: :class:`TuneLoss`.  u_limit: the valve's current range [A].
-      learning_rate, clip_norm: of the default optimizer,
-        ``optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))``
-        on the gradient of log(loss); or pass ``optimizer``.
+      learning_rate, lr_decay, clip_norm: of the default optimizer,
+        ``optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))``
+        on the gradient of log(loss), with lr a cosine decay from
+        learning_rate to lr_decay * learning_rate over n_steps (1.0:
+        constant); or pass ``optimizer``.  The batches are fresh and the max
+        or peak terms noisy, so a decay lets the last steps settle.
       gradient: "forward" (jvp over the parameters; the default, faster at
         this parameter count: see experiments/benchmark) or "reverse"
         (checkpointed scan, memory bounded in the horizon).
@@ -497,7 +500,10 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     space.check(base)
     flat0, unravel = ravel_pytree(space.encode(base))
     value_and_grad = functools.partial(_value_and_grad, st, init, space, loss, gradient, dyn, base)
-    opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate))
+    if not 0 < lr_decay <= 1:
+        raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
+    lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
+    opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
     devices = [d for d in (jax.local_devices() if devices is None else devices)]
     while batch_size % len(devices):
@@ -506,7 +512,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
 
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
                      scenario, base)
-    config["max_diverged"] = max_diverged
+    config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None)
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)

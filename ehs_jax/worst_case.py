@@ -26,13 +26,13 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
-from .batch import MATCHED, Scenario, _case_dyn, prepare_batch
+from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
-from .simulate import Status, _run, resolve_controller
+from .simulate import Status, resolve_controller
 
 __all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
 
@@ -121,7 +121,7 @@ class WorstCase(NamedTuple):
 
 def _rms(st, init, dyn, box, setup, q_one):
     case = jax.tree_util.tree_map(lambda a: a[0], cases_from_unit(q_one[None], box, setup))
-    metrics, _ = _run(st, init, _case_dyn(st, dyn, case))
+    metrics, _ = _run_case(st, init, dyn, case)
     return metrics.rms_e, metrics.status
 
 

@@ -70,6 +70,7 @@ def _tune_one(controller, args, key, out: Path):
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
+                   lr_decay=args.lr_decay,
                    t_final=args.t_final, max_diverged=max_diverged,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
@@ -114,6 +115,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--t-final", type=float, default=2.0, help="horizon [s]; errors count after t_final / 2")
     ap.add_argument("--lr", type=float, default=0.4, help="Adam step in log-gain units")
+    ap.add_argument("--lr-decay", type=float, default=0.1,
+                    help="final learning rate as a fraction of --lr (cosine decay; 1 = constant)")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")

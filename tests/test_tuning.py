@@ -146,6 +146,12 @@ def test_tune_reduces_the_loss_and_never_returns_nan_gains():
     assert wild.n_rejected >= 1 and wild.n_rejected == int(np.sum(np.isnan(wild.loss)))
     assert np.all(wild.step_scale[1:][~wild.accepted[:-1]] < 1.0)  # each rejection halved the next trial step
     assert np.all(np.isfinite(ravel_pytree(ej.gains_to_dict(wild.gains))[0]))
+    # a cosine-decayed learning rate: the same first step, smaller later ones
+    decayed = ej.tune(jax.random.key(7), "arc", n_steps=3, learning_rate=0.05, lr_decay=0.1,
+                      sampler=lambda key, n: fixed, **TUNE)
+    assert decayed.loss[1] == pytest.approx(res.loss[1], rel=1e-12) and decayed.loss[2] != res.loss[2]
+    with pytest.raises(ValueError, match="lr_decay"):
+        ej.tune(jax.random.key(7), lr_decay=0.0)
 
 
 def test_resume_continues_an_interrupted_run_exactly(tmp_path):
