@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import re
 
-__all__ = ["use_host_devices"]
+__all__ = ["use_host_devices", "use_compilation_cache"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -37,3 +37,25 @@ def use_host_devices(n: int | None = None) -> int:
         return have
     os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={n}").strip()
     return n
+
+
+def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
+    """Keep compiled programs on disk, so a re-run skips XLA compilation.
+
+    A batch simulation compiles for 10-20 s per static configuration (the
+    ARC law is a large program); with the cache a second run of the same
+    experiment loads it instead (measured in experiments/benchmark.py).
+    Entries are keyed by the program and the JAX/XLA version, so a stale one
+    is never reused.  ``path`` defaults to ``$EHS_JAX_CACHE`` or
+    ``~/.cache/ehs_jax/xla``; only programs that took at least
+    ``min_compile_time_s`` to compile are stored.  Returns the directory.
+    The cache is trusted code: do not point it at a directory others can write.
+    """
+    import jax
+
+    path = path or os.environ.get("EHS_JAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "ehs_jax", "xla")
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    return str(path)

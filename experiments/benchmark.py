@@ -38,6 +38,10 @@ import ehs_jax as ej
 
 N_DEVICES = ej.use_host_devices()
 ej.enable_x64()
+# a fresh cache: the first compile is cold, a second one after clearing JAX's in-memory caches is the disk hit
+import tempfile  # noqa: E402
+
+CACHE_DIR = ej.use_compilation_cache(tempfile.mkdtemp(prefix="ehs_jax_bench_cache_"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -58,10 +62,10 @@ SIZES = {
     "cases_scaling": (((256, 1024, 4096), 0.05), ((64, 256), 0.01)),
     "steps_scaling": ((1024, (0.025, 0.05, 0.1)), (64, (0.01, 0.02))),
     "memory_steps": ((1000, 10_000, 50_000), (100, 1000)),
-    "gradients": ((16, 0.1), (4, 0.01)),
+    "gradients": ((16, 0.04), (4, 0.01)),
     "gradient_memory": ((1024, 50_000), None),
     "diffrax": ((1024, 0.05), (64, 0.01)),
-    "scipy": ((4, 0.05), (1, 0.005)),
+    "scipy": ((3, 0.05), (1, 0.005)),
 }
 
 
@@ -118,6 +122,10 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
     steps = round(t_final / 2e-5)
     t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics, repeats)
     rate = n_cases * steps / t["median_s"]
+    jax.clear_caches()  # the next first call compiles again, now from the persistent cache
+    start = time.perf_counter()
+    jax.block_until_ready(ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics)
+    t["compile_cached_s"] = max(time.perf_counter() - start - t["median_s"], 0.0)
     return {"cases": n_cases, "steps": steps, **t, "case_steps_per_s": rate,
             "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops}
 
@@ -269,7 +277,8 @@ def main() -> None:
     print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}")
     report["forward"] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"], peak_gflops)
     print(f"forward ARC {f['cases']} cases x {f['steps']} steps: {f['case_steps_per_s']:.3g} case-steps/s, "
-          f"{f['gflops']:.1f} GFLOP/s = {100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s)")
+          f"{f['gflops']:.1f} GFLOP/s = {100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s, "
+          f"{f['compile_cached_s']:.1f} s from the disk cache)")
     report["scaling"] = {"cases": cases_scaling(*size["cases_scaling"], args.repeats),
                          "steps": steps_scaling(*size["steps_scaling"], args.repeats),
                          "memory_vs_steps": memory_vs_steps(size["memory_steps"])}

@@ -36,6 +36,7 @@ import ehs_jax as ej
 
 N_DEVICES = ej.use_host_devices()  # before JAX starts: shard the cases over every core
 ej.enable_x64()
+ej.use_compilation_cache()  # a re-run loads its compiled programs from disk
 
 import jax  # noqa: E402
 import matplotlib  # noqa: E402

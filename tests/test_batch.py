@@ -204,6 +204,17 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     assert result["status_equal"] and result["diff"] <= 1e-13, result
 
 
+def test_compilation_cache_stores_compiled_programs(tmp_path):
+    code = ("import ehs_jax as ej, jax, jax.numpy as jnp, os, sys; "
+            "path = ej.use_compilation_cache(sys.argv[1], min_compile_time_s=0.0); "
+            "jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.ones(3)).block_until_ready(); "
+            "print(len(os.listdir(path)))")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache")], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert int(out.stdout.strip().splitlines()[-1]) >= 1
+
+
 # ---------------------------------------------------------------- worst case
 
 def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
@@ -219,25 +230,34 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # (measured: 24 % off at h = 1e-5 on one start, exact at 1e-6), while AD
     # differentiates the piecewise-smooth map exactly.
     smooth = ej.MATCHED._replace(plant_friction="tanh")
-    objective = {}
-    for c in ("arc", "drc"):
-        st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), c, setup=SETUP, t_final=T_FINAL,
-                                      t_settle=T_SETTLE, scenario=smooth)
-        objective[c] = wc_mod._objective_fns(st, init, dyn, box, SETUP)
-    forward, value_and_grad = objective["arc"]
-    value, _, grad = value_and_grad(q)
-    np.testing.assert_allclose(value, forward(q)[0], rtol=1e-12)
-    for j in range(6):
-        h = 1e-5
-        dq = jnp.zeros(6).at[j].set(h)
-        fd = (forward(q + dq)[0] - forward(q - dq)[0]) / (2 * h)
-        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(value))))
+    st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
+                                  t_settle=T_SETTLE, scenario=smooth)
+    # ARC and DRC on a controller axis, at the shapes the joint search below uses
+    # ((2, 2, 6) for gradients, (2, 8, 6) for its random baseline), so that it
+    # reuses these two compilations
+    configs = jax.tree_util.tree_map(lambda a, b: jnp.stack([jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)]),
+                                     ej.ARC, ej.DRC)
+    args = (st, init, dyn, configs, box, SETUP)
+    value, _, grad = wc_mod._value_and_grad(*args, jnp.stack([q, q]))
+
+    def forward(points):  # (n, 6) -> (2, n) rms_e, evaluated 8 points per call
+        out = [wc_mod._forward(*args, jnp.stack([points[i:i + 8]] * 2))[0] for i in range(0, points.shape[0], 8)]
+        return jnp.concatenate(out, axis=1)
+
+    h = 1e-5
+    shifts = jnp.concatenate([h * jnp.eye(6), -h * jnp.eye(6)])  # (12, 6): +h e_j, then -h e_j
+    points = (q[:, None, :] + shifts[None]).reshape(-1, 6)      # (24, 6): start-major
+    shifted = forward(jnp.concatenate([points, q, jnp.tile(q, (3, 1))]))  # (2, 32): padded to 4 calls of 8
+    np.testing.assert_allclose(value, shifted[:, 24:26], rtol=1e-12)
+    by_start = shifted[:, :24].reshape(2, 2, 12)                 # (controller, start, +h e_j | -h e_j)
+    fd = (by_start[..., :6] - by_start[..., 6:]) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-9 * float(jnp.max(jnp.abs(value))))
 
     # ARC and DRC searched together (one program, a controller axis) from the same starts
     found = ej.worst_case_search(key, ["arc", "drc"], setup=SETUP, scenario=smooth, t_final=T_FINAL,
                                  t_settle=T_SETTLE, n_starts=2, n_iters=3, learning_rate=0.05)
-    for c, w in found.items():
-        np.testing.assert_allclose(w.history[0], objective[c][0](q)[0], rtol=1e-12)
+    for i, c in enumerate(("arc", "drc")):
+        np.testing.assert_allclose(found[c].history[0], value[i], rtol=1e-12)
     w = found["arc"]
     assert w.history.shape == (4, 2) and w.random_rms.shape == (8,) and w.n_simulations == 8
     assert np.all(np.diff(w.history.max(axis=1)) > 0)  # each ascent step raised the worst start
