@@ -43,7 +43,7 @@ from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, Status, _with_fields
 
-__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
+__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "select_validated", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
            "ARC_TUNABLE", "PID_TUNABLE"]
 
@@ -274,11 +274,38 @@ def heldout_summary(metrics: CaseMetrics) -> dict:
 # ------------------------------------------------------------------ safety back-off
 
 class BackOff(NamedTuple):
-    """Result of :func:`back_off`: the gains chosen and what each fraction tried gave."""
+    """Result of :func:`back_off` / :func:`select_validated`: the gains chosen and what each candidate gave.
+
+    fraction: of the tuned step (back_off), or None.  step: the training step
+    whose trial point was chosen (select_validated), or None.
+    """
 
     gains: Any
     fraction: float | None
-    tried: list  # [{fraction, **heldout_summary}]
+    tried: list  # [{fraction or step, **heldout_summary}]
+    step: int | None = None
+
+
+def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str, run_batch_kw: dict):
+    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
+    from .batch import run_batch
+
+    if unstable not in ("none", "start"):
+        raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
+    controller = "pid" if result.space.kind == "pid" else "arc"
+    tried = []
+
+    def evaluate(gains, **label):
+        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run_batch_kw)
+        tried.append({**label, **heldout_summary(res.metrics)})
+        return tried[-1]
+
+    allowed = evaluate(result.initial_gains, fraction=0.0)["n_unstable"] if unstable == "start" else 0
+
+    def holds(summary):
+        return summary["n_unstable"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
+
+    return evaluate, holds, tried
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
@@ -296,28 +323,41 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     ``tried`` as fraction 0.  Keywords go to :func:`~ehs_jax.run_batch`
     (scenario, t_final, dt, ...).
     """
-    if unstable not in ("none", "start"):
-        raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
-    from .batch import run_batch
-
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
-    tried, allowed = [], 0
-    controller = "pid" if space.kind == "pid" else "arc"
-
-    def validate(s):
-        gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
-        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run_batch_kw)
-        tried.append({"fraction": float(s), **heldout_summary(res.metrics)})
-        return gains, tried[-1]
-
-    if unstable == "start":
-        allowed = validate(0.0)[1]["n_unstable"]
     for s in fractions:
-        gains, summary = validate(s)
-        if summary["n_unstable"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit:
+        gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
+        if holds(evaluate(gains, fraction=float(s))):
             return BackOff(gains, float(s), tried)
     return BackOff(base, None, tried)
+
+
+def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float = 0.03,
+                     unstable: str = "none", **run_batch_kw) -> BackOff:
+    """Among the run's best trial points, the one a validation batch rates best.
+
+    Fresh batches make the training loss noisy, and the peak-current terms
+    make the last iterate wander, so the last point is not always the best
+    one visited.  This validates the final accepted point and the
+    ``n_best`` accepted trial points of lowest training loss on ``cases``
+    (a batch disjoint from the held-out one) and returns the one of lowest
+    mean rms_e among those that hold (as in :func:`back_off`); ``gains`` is
+    None if none holds.  ``tried`` lists each with its ``step``.
+    """
+    if not isinstance(n_best, int) or n_best < 1:
+        raise ValueError(f"n_best must be a positive int, got {n_best!r}")
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
+    accepted = np.flatnonzero(result.accepted)
+    order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
+    steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
+    best, best_step, best_rms = None, None, np.inf
+    for i in steps:
+        gains = result.gains_at(i)
+        summary = evaluate(gains, step=i)
+        if holds(summary) and summary["mean_rms_e"] is not None and summary["mean_rms_e"] < best_rms:
+            best, best_step, best_rms = gains, i, summary["mean_rms_e"]
+    return BackOff(best, None, tried, best_step)
 
 
 # ------------------------------------------------------------------ the tuner
@@ -349,6 +389,14 @@ class TuneResult(NamedTuple):
     gradient: str
     wall_s: float
     space: GainSpace
+    trials: np.ndarray | None = None  # (n_steps, n_params) flat trial point of each step
+
+    def gains_at(self, step: int):
+        """The gains of step ``step``'s trial point (accepted or not)."""
+        if self.trials is None or not 0 <= step < len(self.trials):
+            raise ValueError(f"no trial point recorded for step {step!r}")
+        _, unravel = ravel_pytree(self.space.encode(self.initial_gains))
+        return jax.device_get(self.space.decode(unravel(jnp.asarray(self.trials[step])), self.initial_gains))
 
 
 class _State(NamedTuple):
@@ -543,7 +591,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
                       accepted=np.asarray(log["accepted"], dtype=bool),
                       n_rejected=int(np.sum(~np.asarray(log["accepted"], dtype=bool))),
                       grad_norm=as_array(log["grad_norm"]), step_scale=as_array(log["step_scale"]),
-                      gradient=gradient, wall_s=wall, space=space)
+                      gradient=gradient, wall_s=wall, space=space,
+                      trials=np.asarray(log["trials"], dtype=float) if log.get("trials") else None)
 
 
 def _project_flat(flat, space: GainSpace, unravel):
@@ -560,6 +609,7 @@ def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key,
     log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()} if isinstance(v, dict) else v)
            for k, v in state.log.items()}
     log["accepted"].append(bool(ok))
+    log.setdefault("trials", []).append(np.asarray(trial, dtype=float).tolist())
     log["step_scale"].append(float(state.scale))
     log["grad_norm"].append(float(np.linalg.norm(grad)) if ok else None)
     log["loss"].append(float(np.exp(value)) if ok else None)

@@ -242,6 +242,17 @@ def peer_scipy(n_cases: int, t_final: float) -> dict:
     return out
 
 
+def _finite(tree):
+    """The report with NaN/inf as null (strict JSON), e.g. a cost XLA does not report."""
+    if isinstance(tree, dict):
+        return {k: _finite(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_finite(v) for v in tree]
+    if isinstance(tree, float) and not np.isfinite(tree):
+        return None
+    return tree
+
+
 def _print_table(r: dict) -> None:
     f = r["forward"]
     rows = [("ehs_jax run_batch (ARC, metrics)", f"{f['cases']} x {f['steps']}", f["case_steps_per_s"], 1.0)]
@@ -300,7 +311,7 @@ def main() -> None:
                        "numpy_rk4": "left out: the law's partials come from JAX autodiff; a NumPy peer would need "
                                     "them derived by hand (a second implementation of the law)"}
     _print_table(report)
-    write_json_atomic(args.out / "benchmark.json", report)
+    write_json_atomic(args.out / "benchmark.json", _finite(report))
     print(f"wrote {args.out / 'benchmark.json'}")
 
 

@@ -17,10 +17,13 @@ ARC gains are re-validated at dt/2 on a subset of the held-out cases, so that
 tuning cannot exploit the integrator.
 
 A finite training batch cannot reveal the rare case that the tuned gains make
-too stiff for dt (measured: 6 of 1024 held-out cases diverged at the last
-iterate, all stable at dt/4).  So the tuned step is backed off toward the
-start (ej.back_off) until a validation batch from the training stream has no
-divergence and max |u| <= u_max.  Writes OUT/tune.json, OUT/tune.png and
+too stiff for dt (measured: 6 of 1024 held-out cases diverged at a last
+iterate, all stable at dt/4), and the fresh-batch loss is noisy.  So the
+gains are chosen on a validation batch from the training stream
+(ej.select_validated): of the final point and the --n-best visited points of
+lowest training loss, the one of lowest validation error with no divergence
+and max |u| <= u_max; if none holds, the last step is backed off toward the
+start (ej.back_off) until one does.  Writes OUT/tune.json, OUT/tune.png and
 OUT/{arc,pid}_gains.json (loadable with ej.load_gains); a checkpoint per
 controller lets --resume continue an interrupted run.
 """
@@ -122,7 +125,8 @@ def main() -> None:
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")
-    ap.add_argument("--validation", type=int, default=512, help="validation cases of the safety back-off")
+    ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
+    ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
     ap.add_argument("--checkpoint-every", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="continue from OUT/*_checkpoint.npz")
@@ -144,11 +148,15 @@ def main() -> None:
         runs[controller.upper()] = res
         print(f"{controller.upper()}: back-off on {validation.n} validation cases ({res.n_rejected} rejected steps, "
               f"{res.wall_s:.0f} s)")
-        bo = ej.back_off(res, validation, fractions=FRACTIONS, u_limit=U_MAX, scenario=ej.TUNING,
-                         unstable="start" if controller == "pid" else "none",
-                         t_final=args.t_final, progress=True)
-        for t in bo.tried:
-            print(f"  fraction {t['fraction']:.2f}: unstable {t['n_unstable']}/{t['n']}, over stable cases "
+        unstable = "start" if controller == "pid" else "none"
+        kw = dict(u_limit=U_MAX, unstable=unstable, scenario=ej.TUNING, t_final=args.t_final, progress=True)
+        first = ej.select_validated(res, validation, n_best=args.n_best, **kw)
+        # none of the visited points holds: step back from the last one toward the start
+        bo = first if first.gains is not None else ej.back_off(res, validation, fractions=FRACTIONS, **kw)
+        tried = first.tried + (bo.tried if bo is not first else [])
+        for t in tried:
+            where = f"step {t['step']}" if "step" in t else f"fraction {t['fraction']:.2f}"
+            print(f"  {where}: unstable {t['n_unstable']}/{t['n']}, over stable cases "
                   f"max|u| {_fmt(t['max_u'], 1e3)} mA, mean rms_e {_fmt(t['mean_rms_e'], 1e6)} um")
         tuned = bo.gains
         print(f"{controller.upper()}: held-out after")
@@ -161,7 +169,8 @@ def main() -> None:
         report[controller] = {
             "initial_gains": ej.gains_to_dict(initial[controller]), "tuned_gains": ej.gains_to_dict(tuned),
             "last_iterate_gains": ej.gains_to_dict(res.gains),
-            "back_off": {"fraction": bo.fraction, "validation_cases": validation.n, "tried": bo.tried},
+            "selection": {"step": bo.step, "fraction": bo.fraction, "validation_cases": validation.n,
+                          "tried": tried},
             "history": _history(res), "heldout_before": before, "heldout_after": after,
             "half_dt_check": {"n": half.n, "mean_rms_e_dt": at_dt["mean_rms_e"],
                               "mean_rms_e_half_dt": at_half["mean_rms_e"],

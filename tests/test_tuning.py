@@ -239,3 +239,12 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert [t["fraction"] for t in start.tried] == [0.0, 1.0] and start.fraction == 1.0
     with pytest.raises(ValueError, match="unstable"):
         ej.back_off(res, val, unstable="some", **kw)
+    # every trial point is recorded; the first is the start
+    assert res.trials.shape == (2, len(ravel_pytree(res.params)[0]))
+    np.testing.assert_allclose(ravel_pytree(ej.gains_to_dict(res.gains_at(0)))[0],
+                               ravel_pytree(ej.gains_to_dict(res.initial_gains))[0], rtol=1e-12)
+    picked = ej.select_validated(res, val, n_best=2, u_limit=1.0, **kw)
+    by_step = {t["step"]: t["mean_rms_e"] for t in picked.tried}
+    assert set(by_step) == {0, 1} and picked.step == min(by_step, key=by_step.get)
+    assert ej.gains_to_dict(picked.gains) == ej.gains_to_dict(res.gains_at(picked.step))
+    assert ej.select_validated(res, val, n_best=1, u_limit=1e-9, **kw).gains is None
