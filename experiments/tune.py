@@ -146,7 +146,7 @@ def main() -> None:
                                                              label="initial")
         res = _tune_one(controller, args, k_train, args.out)
         runs[controller.upper()] = res
-        print(f"{controller.upper()}: back-off on {validation.n} validation cases ({res.n_rejected} rejected steps, "
+        print(f"{controller.upper()}: selection on {validation.n} validation cases ({res.n_rejected} rejected steps, "
               f"{res.wall_s:.0f} s)")
         unstable = "start" if controller == "pid" else "none"
         kw = dict(u_limit=U_MAX, unstable=unstable, scenario=ej.TUNING, t_final=args.t_final, progress=True)
