@@ -95,7 +95,7 @@ def _figure(runs: dict, rms: dict, path: Path) -> None:
         ax[0].semilogy(steps, res.loss, "o-", ms=3, label=f"{name} (rejected {res.n_rejected})")
     ax[0].set_xlabel("training step (fresh batch each)")
     ax[0].set_ylabel("training loss [um]")
-    ax[0].set_title("loss: mean rms e over [1, 2] s + saturation penalty")
+    ax[0].set_title("loss: mean rms e over [1, 2] s + current penalties")
     ax[0].legend()
     for (name, when), values in rms.items():
         v = np.sort(values[np.isfinite(values)]) * 1e6
