@@ -15,7 +15,6 @@ number of simulations.
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Any, NamedTuple
 
@@ -159,22 +158,6 @@ def _value_and_grad_impl(st, init, dyn, configs, box, setup, q):
 # several of them are searched at once along a leading controller axis.
 _forward = jax.jit(_forward_impl, static_argnums=(0, 1))
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
-
-
-def _objective_fns(st, init, dyn, box, setup, configs=None):
-    """(q -> (rms_e, status), q -> (rms_e, status, d rms_e / d q)) over (n, 6) unit-box points.
-
-    With ``configs`` (a stacked :class:`~ehs_jax.ARCConfig`, leading axis n_c)
-    both take and return a leading controller axis: q (n_c, n, 6).
-    """
-    if configs is not None:
-        args = (st, init, dyn, configs, box, setup)
-        return functools.partial(_forward, *args), functools.partial(_value_and_grad, *args)
-    # the loop's own controller on a controller axis of length 1 (PID: none to vmap)
-    own = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], dyn.config)
-    args = (st, init, dyn, own, box, setup)
-    squeeze = functools.partial(jax.tree_util.tree_map, lambda a: a[0])
-    return (lambda q: squeeze(_forward(*args, q[None])), lambda q: squeeze(_value_and_grad(*args, q[None])))
 
 
 def _stable(status):
