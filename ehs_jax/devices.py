@@ -44,7 +44,9 @@ def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
 
     A batch simulation compiles for 10-20 s per static configuration (the
     ARC law is a large program); with the cache a second run of the same
-    experiment loads it instead (measured in experiments/benchmark.py).
+    experiment can load XLA's compiled program instead of compiling it
+    (tracing still runs, about half of the cold time; experiments/benchmark.py
+    measures both and has not yet shown a gain in one process).
     Entries are keyed by the program and the JAX/XLA version, so a stale one
     is never reused.  ``path`` defaults to ``$EHS_JAX_CACHE`` or
     ``~/.cache/ehs_jax/xla``; only programs that took at least
