@@ -130,19 +130,11 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
             "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops}
 
 
-def cases_scaling(ns, t_final: float, repeats: int) -> list:
+def scaling(sizes, repeats: int) -> list:
+    """Median wall time of run_batch at each (cases, t_final) in sizes."""
     out = []
-    for n in ns:
+    for n, t_final in sizes:
         cases = ej.sample_cases(jax.random.key(0), n)
-        t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
-        out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
-    return out
-
-
-def steps_scaling(n: int, horizons, repeats: int) -> list:
-    cases = ej.sample_cases(jax.random.key(0), n)
-    out = []
-    for t_final in horizons:
         t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
         out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
     return out
@@ -290,8 +282,10 @@ def main() -> None:
     print(f"forward ARC {f['cases']} cases x {f['steps']} steps: {f['case_steps_per_s']:.3g} case-steps/s, "
           f"{f['gflops']:.1f} GFLOP/s = {100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s, "
           f"{f['compile_cached_s']:.1f} s from the disk cache)")
-    report["scaling"] = {"cases": cases_scaling(*size["cases_scaling"], args.repeats),
-                         "steps": steps_scaling(*size["steps_scaling"], args.repeats),
+    ns, t_cases = size["cases_scaling"]
+    n_steps, horizons = size["steps_scaling"]
+    report["scaling"] = {"cases": scaling([(n, t_cases) for n in ns], args.repeats),
+                         "steps": scaling([(n_steps, t) for t in horizons], args.repeats),
                          "memory_vs_steps": memory_vs_steps(size["memory_steps"])}
     for row in report["scaling"]["cases"] + report["scaling"]["steps"]:
         print(f"  {row['cases']:5d} cases x {row['steps']:6d} steps: {row['median_s']:.3f} s")
