@@ -4,13 +4,13 @@ systems under nonlinear adaptive robust control (ARC).
 Call :func:`enable_x64` once at program start; simulation is meant for float64.
 """
 
-from .batch import MATCHED, REALISTIC, BatchResult, Scenario, prepare_batch, run_batch, summarize
+from .batch import MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult, Scenario, prepare_batch, run_batch, summarize
 from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, compare_controllers, default_benchmark
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
 from .cases import DISTURBANCE_KINDS, Cases, Spreads, case_count, sample_cases
 from .devices import use_compilation_cache, use_host_devices
 from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
-from .integrators import rk4_stability, rk4_step
+from .integrators import STAGES, rk4_stability, rk4_step
 from .metrics import rms
 from .params import ARCGains, Bounds, PIDGains, PlantParams, default_bounds, replace, theta_from_plant
 from .pid import pid_control
@@ -28,14 +28,14 @@ from .trajectory import filter_coefficients, initial_planning_error, reference_w
 __version__ = "0.1.0"
 
 __all__ = [
-    "MATCHED", "REALISTIC", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
+    "MATCHED", "REALISTIC", "UNROLL_CASE_STEPS", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
     "DISTURBANCE_KINDS", "Cases", "Spreads", "case_count", "sample_cases", "MultisineDisturbance",
     "use_host_devices", "use_compilation_cache", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
     "CaseMetrics", "SearchBox", "WorstCase", "cases_from_unit", "worst_case_search",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",
     "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",
     "ConstantDisturbance", "SinusoidalDisturbance",
-    "rk4_stability", "rk4_step",
+    "STAGES", "rk4_stability", "rk4_step",
     "rms",
     "ARCGains", "Bounds", "PIDGains", "PlantParams", "default_bounds", "replace", "theta_from_plant",
     "pid_control",

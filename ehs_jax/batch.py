@@ -32,9 +32,15 @@ from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
 from .simulate import CaseMetrics, Solution, Status, _Dyn, _prepare, _Record, _run, _solution, _Static, resolve_controller
 
-__all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize"]
+__all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS"]
 
 Array = Any
+
+UNROLL_CASE_STEPS = 5e7
+"""Batch size x plant steps from which ``run_batch(stages="auto")`` unrolls the
+RK4 stages.  On the 2-core reference machine unrolling adds ~8 s of compile and
+saves ~7e-7 s per case-step, so it pays from ~1.2e7 case-steps; the threshold
+leaves a margin for slower compilers."""
 
 
 class Scenario(NamedTuple):
@@ -151,7 +157,8 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                   scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
                   t_settle: float | None = None, u_limit: float | None = None, save_every: int | None = None,
                   fields=None, init_trajectory: bool = True, divergence_threshold: float = 1.0,
-                  checkpoint: bool = False, check_dt: bool = True, partials: str = "sparse"):
+                  checkpoint: bool = False, check_dt: bool = True, partials: str = "sparse",
+                  stages: str = "scan"):
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
     The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
@@ -176,7 +183,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                              disturbance=c0.disturbance, x0=c0.x0, controller=law,
                              init_trajectory=init_trajectory, save_every=save_every or 1,
                              divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
-                             t_settle=t_settle, u_limit=u_limit, check_dt=check_dt, **opts)
+                             t_settle=t_settle, u_limit=u_limit, check_dt=check_dt, stages=stages, **opts)
     keep = () if save_every is None else _trajectory_fields(fields)
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
@@ -194,6 +201,12 @@ def _trajectory_fields(fields) -> tuple:
     return fields
 
 
+def _pick_stages(stages: str, case_steps: int) -> str:
+    if stages != "auto":
+        return stages
+    return "unrolled" if case_steps >= UNROLL_CASE_STEPS else "scan"
+
+
 def _chunks(n: int, chunk_size: int, n_devices: int) -> tuple[int, list[np.ndarray]]:
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
@@ -206,7 +219,8 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
               scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
               t_settle: float | None = None, u_limit: float | None = None, chunk_size: int = 1024,
               devices=None, save_every: int | None = None, fields=None, progress: bool = False,
-              init_trajectory: bool = True, divergence_threshold: float = 1.0) -> BatchResult:
+              init_trajectory: bool = True, divergence_threshold: float = 1.0,
+              stages: str = "auto") -> BatchResult:
     """Run one controller on every case of a batch.
 
     Args:
@@ -231,6 +245,9 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       fields: which trajectory fields to keep (default all); e.g. ("e", "u").
       progress: show a progress bar over chunks.
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
+      stages: RK4 stage layout, "scan", "unrolled" or "auto" (default):
+        unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
+        ~1.9x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
     Returns:
       :class:`BatchResult`.  Unstable cases are flagged in metrics.status, never dropped.
     Raises:
@@ -241,7 +258,9 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         u_limit = scenario.u_max if scenario.u_max is not None else 0.03
     st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
                                   dt=dt, t_settle=t_settle, u_limit=u_limit, save_every=save_every, fields=fields,
-                                  init_trajectory=init_trajectory, divergence_threshold=divergence_threshold)
+                                  init_trajectory=init_trajectory, divergence_threshold=divergence_threshold,
+                                  stages="scan" if stages == "auto" else stages)
+    st = dataclasses.replace(st, stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
     devices = list(jax.local_devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())

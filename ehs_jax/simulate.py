@@ -25,7 +25,7 @@ from jax.flatten_util import ravel_pytree
 from . import _tree
 from ._validation import concrete
 from .arc import _MIN_DROP_FRACTION, AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control
-from .integrators import rk4_stability, rk4_step
+from .integrators import STAGES, rk4_stability, rk4_step
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .pid import pid_control
 from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
@@ -154,6 +154,7 @@ class _Static:
     keep: tuple = ()         # record fields returned as trajectories (() = metrics only)
     checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
     partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
+    stages: str = "scan"      # RK4 stage layout (integrators.rk4_step)
 
 
 class _Dyn(NamedTuple):
@@ -277,14 +278,15 @@ class _Loop(NamedTuple):
         """One control update k -> k+1: (next state, record at step start)."""
         t = jnp.asarray(k, self.dyn.x0.dtype) * self.control_dt
         if not self.sampled:
-            return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True)
+            return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True,
+                            stages=self.st.stages)
         r = self.r(t, s.ed)
         meas = self.to_physical(s.x)[:4] + self.noise(k)
         u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
 
         def substep(x, j):
             tj = t + jnp.asarray(j, t.dtype) * self.st.dt
-            return rk4_step(lambda tt, xx: self.plant_rhs(tt, xx, u), tj, x, self.st.dt), None
+            return rk4_step(lambda tt, xx: self.plant_rhs(tt, xx, u), tj, x, self.st.dt, stages=self.st.stages), None
 
         x_next, _ = jax.lax.scan(substep, s.x, jnp.arange(self.st.n_sub))
         Ts = self.control_dt
@@ -406,7 +408,7 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
     if st.checkpoint:
         guarded = jax.checkpoint(guarded)
     zero_rec = _record_zeros(dyn.x0.shape[0], dtype)
-    kept_zero = {f: getattr(zero_rec, f) for f in st.keep}
+    kept_zero = _tree.anchored_zeros({f: getattr(zero_rec, f) for f in st.keep}, dyn)
 
     def segment(carry, kc):
         def inner(c, j):
@@ -421,7 +423,9 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
     if st.checkpoint:
         segment = jax.checkpoint(segment)
     zero = jnp.zeros((), dtype)
-    carry0 = (s0, jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields)))
+    # anchored: every carry starts with the batch/tangent structure it ends with (see _tree.anchor)
+    carry0 = _tree.anchored_zeros((s0, jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields))), dyn)
+    carry0 = (jax.tree_util.tree_map(jnp.add, s0, carry0[0]),) + carry0[1:]
     (_, status, acc), kept = jax.lax.scan(segment, carry0, jnp.arange(n_steps // S + 1))
     metrics = _metrics(acc, status, st.law)
     return metrics, (kept if st.keep else None)
@@ -482,7 +486,7 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              noise_key: Array | None = None, init_trajectory: bool = True,
              save_every: int = 1, divergence_threshold: Array = 1.0,
              beta_drift: Array | None = None, t_settle: Array | None = None,
-             u_limit: Array | None = None, check_dt: bool = True):
+             u_limit: Array | None = None, check_dt: bool = True, stages: str = "scan"):
     """Validate the inputs of :func:`simulate`; return (static config, init flag, traced inputs)."""
     warn_if_not_x64()
     law = resolve_controller(controller)
@@ -510,6 +514,8 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         control_dt = _concrete_float("control_dt", control_dt)
         n_sub = _steps("control_dt", control_dt, dt)
         n_control = _steps("t_final", t_final, control_dt)
+    if stages not in STAGES:
+        raise ValueError(f"stages must be one of {STAGES}, got {stages!r}")
     if not isinstance(save_every, int) or save_every < 1 or n_control % save_every:
         raise ValueError(f"save_every must be a positive int dividing the {n_control} control updates, got {save_every!r}")
 
@@ -540,7 +546,7 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         u_limit = np.inf if u_max is None else u_max
     st = _Static("pid" if is_pid else "arc", valve, plant_friction, dt, n_control, n_sub, save_every,
                  u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
-                 keep=_Record._fields)
+                 keep=_Record._fields, stages=stages)
     dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
                theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
                noise_std if noisy else None, noise_key if noisy else None,
@@ -625,6 +631,9 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       u_limit: current counted by ``metrics.sat_frac`` [A] (default u_max, else none).
       check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
         a stable linear mode of the closed loop at t = 0 (default True).
+      stages: "scan" (default; shortest compile) or "unrolled" (RK4 stages
+        fused by XLA: ~1.9x faster per step, ~2x compile time); same values
+        to round-off (see :func:`ehs_jax.rk4_step`).
     Returns:
       :class:`Solution`; arrays have n = n_updates / save_every + 1 points.
     Raises:

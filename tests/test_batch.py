@@ -123,6 +123,19 @@ def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases
     np.testing.assert_allclose(res.trajectories.t, sol.t)
 
 
+def test_unrolled_rk4_stages_equal_the_stage_scan(batch_result, drift_cases):
+    # the same arithmetic laid out differently by XLA: equal to round-off
+    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, stages="unrolled")
+    for name in ej.CaseMetrics._fields:
+        np.testing.assert_allclose(getattr(res.metrics, name), getattr(batch_result.metrics, name), rtol=1e-10,
+                                   atol=1e-300, err_msg=name)
+    # "auto" unrolls only where the longer compile pays
+    from ehs_jax.batch import _pick_stages
+    assert _pick_stages("auto", int(ej.UNROLL_CASE_STEPS)) == "unrolled"
+    assert _pick_stages("auto", int(ej.UNROLL_CASE_STEPS) - 1) == "scan"
+    assert _pick_stages("scan", 10 ** 12) == "scan"
+
+
 def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_result, drift_cases):
     sol = _single(drift_cases.case(1), save_every=1)  # every control update
     t, e, u = np.asarray(sol.t), np.asarray(sol.e), np.asarray(sol.u)

@@ -155,6 +155,8 @@ def test_bad_configuration_raises(model, gains, bounds):
         _sim(model, gains, bounds, valve="second-order")
     with pytest.raises(ValueError, match="save_every"):
         _sim(model, gains, bounds, save_every=7)
+    with pytest.raises(ValueError, match="stages"):
+        _sim(model, gains, bounds, stages="fused")
 
 
 def test_arc_beats_the_comparison_controllers_on_the_default_benchmark():
