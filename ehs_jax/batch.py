@@ -111,16 +111,18 @@ def _percentiles(values: np.ndarray, percentiles) -> dict:
     names = {50: "p50", 95: "p95", 100: "max"}
     values = values[~np.isnan(values)]  # e.g. V4 ratios of PID
     if values.size == 0:
-        return {names.get(q, f"p{q}"): None for q in percentiles}
-    return {names.get(q, f"p{q}"): float(np.percentile(values, q)) for q in percentiles}
+        return {**{names.get(q, f"p{q}"): None for q in percentiles}, "mean": None}
+    finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731  (strict JSON)
+    return {**{names.get(q, f"p{q}"): finite(np.percentile(values, q)) for q in percentiles},
+            "mean": finite(np.mean(values))}
 
 
 def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
-    """{metric: {p50, p95, max}} over the stable cases, plus the case counts.
+    """{metric: {p50, p95, max, mean}} over the stable cases, plus the case counts.
 
-    Unstable cases are excluded from the percentiles (their metrics describe a
+    Unstable cases are excluded from the statistics (their metrics describe a
     run cut short) and counted in ``unstable``; ``pressure_limit`` counts
-    cases whose |P_L| reached Ps.
+    cases whose |P_L| reached Ps.  Non-finite statistics are None.
     """
     status = np.asarray(metrics.status)
     stable = (status & int(Status.DIVERGED)) == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import re
 
-__all__ = ["use_host_devices", "use_compilation_cache"]
+__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -61,3 +61,18 @@ def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return str(path)
+
+
+def devices_dividing(n: int, devices=None) -> list:
+    """The longest prefix of ``devices`` (default ``jax.local_devices()``) whose length divides n.
+
+    A case axis of length n shards evenly over these (one device at worst).
+    """
+    import jax
+
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices is empty")
+    while n % len(devices):
+        devices = devices[:-1]
+    return devices

@@ -36,9 +36,10 @@ from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
-from .batch import Scenario, _run_case, prepare_batch
+from .batch import Scenario, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, sample_cases
+from .devices import devices_dividing
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, Status, _with_fields
@@ -260,15 +261,9 @@ def load_gains(path):
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
     """mean_rms_e, p95_rms_e, max_rms_e [m] and max_u [A] over stable cases (None if none), n_unstable, n."""
-    status = np.asarray(metrics.status)
-    stable = (status & int(Status.DIVERGED)) == 0
-    rms_e = np.asarray(metrics.rms_e)[stable]
-    finite = lambda v: float(v) if np.isfinite(v) else None  # noqa: E731
-    return {"mean_rms_e": finite(np.mean(rms_e)) if rms_e.size else None,
-            "p95_rms_e": finite(np.percentile(rms_e, 95)) if rms_e.size else None,
-            "max_rms_e": finite(np.max(rms_e)) if rms_e.size else None,
-            "max_u": finite(np.max(np.asarray(metrics.max_u)[stable])) if rms_e.size else None,
-            "n_unstable": int(np.sum(~stable)), "n": int(status.size)}
+    s = summarize(metrics)
+    return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
+            "max_u": s["max_u"]["max"], "n_unstable": s["unstable"], "n": s["n"]}
 
 
 # ------------------------------------------------------------------ safety back-off
@@ -553,14 +548,13 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
-    devices = [d for d in (jax.local_devices() if devices is None else devices)]
-    while batch_size % len(devices):
-        devices = devices[:-1]
+    devices = devices_dividing(batch_size, devices)
     shard = NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases"))
 
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
                      scenario, base)
-    config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None)
+    config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
+                  u_limit=u_limit, t_settle=t_settle)
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)

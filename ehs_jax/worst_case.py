@@ -28,6 +28,7 @@ from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases
+from .devices import devices_dividing
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
@@ -166,9 +167,7 @@ def _stable(status):
 
 def _lanes(q: Array, devices) -> Array:
     """q with its start axis (axis 1) sharded over the devices that divide it (one device: as is)."""
-    devices = list(devices)
-    while q.shape[1] % len(devices):
-        devices = devices[:-1]
+    devices = devices_dividing(q.shape[1], devices)
     if len(devices) == 1:
         return q
     mesh = Mesh(np.array(devices), ("cases",))

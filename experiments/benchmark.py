@@ -9,7 +9,8 @@ as XLA host devices):
     right-hand side: plant + ARC law + filter) and of one RK4 case-step;
   * forward simulation: ARC (reduced valve, continuous control) through
     ``ej.run_batch``, in case-steps/s, its compile time, and the fraction of
-    the peak flop rate it reaches;
+    the peak flop rate it reaches, with the RK4 stages as a loop ("scan") and
+    unrolled ("unrolled"; what ``stages="auto"`` picks for long runs);
   * scaling: wall time against cases and against steps, and the compiled
     program's temporary memory against steps (metrics only: constant);
   * the gradient of the tuning loss with respect to all tuning parameters, by
@@ -83,7 +84,7 @@ def _timed(fn, repeats: int) -> dict:
 
 
 def _sharded(tree, n: int):
-    devices = jax.local_devices()[:max(d for d in range(1, N_DEVICES + 1) if n % d == 0)]
+    devices = ej.devices_dividing(n)
     return jax.device_put(tree, NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases")))
 
 
@@ -117,16 +118,18 @@ def flop_count() -> dict:
     return {"rhs": rhs, "step_body": step, "flops_per_case_step": per_step}
 
 
-def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float) -> dict:
+def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float,
+            stages: str) -> dict:
     cases = ej.sample_cases(jax.random.key(0), n_cases)
     steps = round(t_final / 2e-5)
-    t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics, repeats)
+    run = lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases, stages=stages).metrics  # noqa: E731
+    t = _timed(run, repeats)
     rate = n_cases * steps / t["median_s"]
     jax.clear_caches()  # the next first call compiles again, now from the persistent cache
     start = time.perf_counter()
-    jax.block_until_ready(ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics)
+    jax.block_until_ready(run())
     t["compile_cached_s"] = max(time.perf_counter() - start - t["median_s"], 0.0)
-    return {"cases": n_cases, "steps": steps, **t, "case_steps_per_s": rate,
+    return {"cases": n_cases, "steps": steps, "stages": stages, **t, "case_steps_per_s": rate,
             "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops}
 
 
@@ -207,16 +210,22 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
     setup = ej.default_benchmark()
     cases = ej.sample_cases(jax.random.key(2), n_cases)
     steps = round(t_final / setup.dt)
-    ours = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics, repeats)
-    final_e = np.asarray(ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases).metrics.final_e)
+    ours = {}
+    for stages in ej.STAGES:
+        run_ours = lambda stages=stages: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases,  # noqa: E731
+                                                      stages=stages).metrics
+        t = _timed(run_ours, repeats)
+        ours[stages] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
+    final_e = np.asarray(run_ours().final_e)
     run = peers.diffrax_batch(_sharded(cases, n_cases), setup, t_final)
     theirs = _timed(run, repeats)
     err = np.asarray(run())
-    return {"cases": n_cases, "steps": steps,
-            "ehs_jax": {**ours, "case_steps_per_s": n_cases * steps / ours["median_s"]},
+    best = min(ours, key=lambda k: ours[k]["median_s"])
+    return {"cases": n_cases, "steps": steps, "ehs_jax": ours[best], "ehs_jax_stages": best,
+            "ehs_jax_by_stages": ours,
             "diffrax": {**theirs, "case_steps_per_s": n_cases * steps / theirs["median_s"]},
             "max_rel_diff_final_e": float(np.max(np.abs(err - final_e) / np.maximum(np.abs(final_e), 1e-300))),
-            "ratio_ehs_jax_over_diffrax": theirs["median_s"] / ours["median_s"]}
+            "ratio_ehs_jax_over_diffrax": theirs["median_s"] / ours[best]["median_s"]}
 
 
 def peer_scipy(n_cases: int, t_final: float) -> dict:
@@ -247,9 +256,10 @@ def _finite(tree):
 
 def _print_table(r: dict) -> None:
     f = r["forward"]
-    rows = [("ehs_jax run_batch (ARC, metrics)", f"{f['cases']} x {f['steps']}", f["case_steps_per_s"], 1.0)]
+    rows = [(f"ehs_jax run_batch (ARC, {f['stages']})", f"{f['cases']} x {f['steps']}", f["case_steps_per_s"], 1.0)]
     d = r["peers"]["diffrax"]
-    rows.append(("ehs_jax run_batch, peer sizes", f"{d['cases']} x {d['steps']}", d["ehs_jax"]["case_steps_per_s"], 1.0))
+    rows.append((f"ehs_jax run_batch, peer sizes ({d['ehs_jax_stages']})", f"{d['cases']} x {d['steps']}",
+                 d["ehs_jax"]["case_steps_per_s"], 1.0))
     rows.append(("diffrax diffeqsolve RK4 + vmap", f"{d['cases']} x {d['steps']}", d["diffrax"]["case_steps_per_s"],
                  d["diffrax"]["case_steps_per_s"] / d["ehs_jax"]["case_steps_per_s"]))
     s = r["peers"]["scipy"]
@@ -278,10 +288,16 @@ def main() -> None:
     print(f"peak float64 matmul: NumPy {pk['numpy_gflops']:.1f}, JAX {pk['jax_gflops']:.1f} GFLOP/s")
     report["flops"] = fl = flop_count()
     print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}")
-    report["forward"] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"], peak_gflops)
-    print(f"forward ARC {f['cases']} cases x {f['steps']} steps: {f['case_steps_per_s']:.3g} case-steps/s, "
-          f"{f['gflops']:.1f} GFLOP/s = {100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s, "
-          f"{f['compile_cached_s']:.1f} s from the disk cache)")
+    report["forward_by_stages"] = {}
+    for stages in ej.STAGES:
+        report["forward_by_stages"][stages] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"],
+                                                          peak_gflops, stages)
+        print(f"forward ARC {f['cases']} cases x {f['steps']} steps, {stages} RK4 stages: "
+              f"{f['case_steps_per_s']:.3g} case-steps/s, {f['gflops']:.1f} GFLOP/s = "
+              f"{100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s, "
+              f"{f['compile_cached_s']:.1f} s from the disk cache)")
+    # the headline: the faster layout (what run_batch's "auto" picks for long runs)
+    report["forward"] = max(report["forward_by_stages"].values(), key=lambda r: r["case_steps_per_s"])
     ns, t_cases = size["cases_scaling"]
     n_steps, horizons = size["steps_scaling"]
     report["scaling"] = {"cases": scaling([(n, t_cases) for n in ns], args.repeats),

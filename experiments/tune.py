@@ -6,8 +6,10 @@ The benchmark (fixed so that runs compare): the design notes' plant and
 uncertainty set with Coulomb friction in the true plant; d = d_n + a sin(w t +
 phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
 0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
-|u| <= 30 mA (penalized in the loss and checked on the held-out cases; the
-loop is not clipped, so a held-out max |u| <= u_max is the gains' own doing).
+|u| <= 30 mA (penalized in the loss against --u-margin x 30 mA, and checked
+on the held-out cases; the loop is not clipped, so a held-out max |u| <=
+u_max is the gains' own doing).  ARC also tunes the initialization filter's
+pole, which sets the start-up transient where most current peaks occur.
 
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
@@ -50,6 +52,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 U_MAX = 0.03
+ARC_PARAMS = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma", "filter_pole")
 # fractions of the tuned step (in log-gain space) tried by the safety back-off, largest first
 FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
 
@@ -73,8 +76,14 @@ def _tune_one(controller, args, key, out: Path):
     # rule would reject nearly every PID step: PID may keep up to a quarter of a
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
+    # The peaks of |u| come mostly from the first milliseconds, where the
+    # initialization filter (52) pulls x1d from the resting plant onto the
+    # reference (its jerk grows as filter_pole^2): ARC tunes the pole too.
+    space = ej.gain_space(controller, params=None if controller == "pid" else ARC_PARAMS)
+    # the training batch is small and its worst peak a noisy estimate of the
+    # held-out one: train against a current limit with a margin below u_max
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
-                   lr_decay=args.lr_decay,
+                   lr_decay=args.lr_decay, space=space, u_limit=args.u_margin * U_MAX,
                    t_final=args.t_final, max_diverged=max_diverged,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
@@ -125,6 +134,8 @@ def main() -> None:
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")
+    ap.add_argument("--u-margin", type=float, default=0.8,
+                    help="the training loss's current limit as a fraction of u_max (validation uses u_max)")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
