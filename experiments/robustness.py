@@ -11,7 +11,9 @@ sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
 each controller and scenario it also runs the worst-case search (projected
 gradient ascent, ``ej.worst_case_search``; the ARC family in one joint search
 from the same starts, PID alone) and random sampling at the same number of
-simulations.  Writes OUT/robustness.json and OUT/*.png.
+simulations, and re-runs the unstable cases at dt/4 (those stable there are
+RK4 stiffness at dt, not closed-loop instability).  Writes
+OUT/robustness.json and OUT/*.png.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import argparse
 import platform
 import time
 from pathlib import Path
+
+import numpy as np
 
 import ehs_jax as ej
 
@@ -55,15 +59,30 @@ def _search_groups(controllers) -> list[list[str]]:
     return [g for g in (family, ["pid"] if "pid" in controllers else []) if g]
 
 
+def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 64) -> dict:
+    """Re-run a controller's unstable cases at dt/4: stiffness (stable there) or instability."""
+    idx = np.flatnonzero(res.unstable)
+    out = {"n": int(idx.size), "dt": setup.dt / 4, "still_unstable": 0, "cases": idx.tolist()}
+    if idx.size == 0:
+        return out
+    # padded to whole blocks (repeats of the cases): one compiled shape for any count
+    padded = np.resize(idx, -(-idx.size // block) * block)
+    again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
+                         t_settle=t_settle, dt=setup.dt / 4, chunk_size=block)
+    out["still_unstable"] = int(np.sum(again.unstable[:idx.size]))
+    return out
+
+
 def _table(name: str, rows: dict) -> None:
     print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
-          f"{'unstable':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
+          f"{'unstable':>9} {'at dt/4':>8} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
         rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
-              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {r['unstable_recheck']['still_unstable']:8d} "
+              f"{fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
 def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
@@ -127,6 +146,8 @@ def main(argv=None) -> dict:
         "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1"},
         "percentiles": "over stable cases; unstable counted separately",
+        "unstable_recheck": "each controller's unstable cases re-run at dt/4: still_unstable of n diverge there "
+                            "too; the others are RK4 stiffness at dt (design notes), not closed-loop instability",
     }, "scenarios": {}}
     figures = []
     for s_name, scenario in SCENARIOS.items():
@@ -138,7 +159,8 @@ def main(argv=None) -> dict:
                                progress=True)
             summary = res.summary()
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
-                       "pressure_limit": summary["pressure_limit"], "worst_case": None, "wall_s": res.wall_s}
+                       "pressure_limit": summary["pressure_limit"], "worst_case": None, "wall_s": res.wall_s,
+                       "unstable_recheck": _recheck_unstable(cases, res, c, setup, scenario, args.t_final, t_settle)}
             results[c] = res
         if s_name in args.search_scenarios:
             for group in _search_groups(args.controllers):
