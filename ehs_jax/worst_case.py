@@ -89,9 +89,11 @@ class WorstCase(NamedTuple):
     omega, phase: its physical values; rms_e [m] and status there.
     history: (n_iters + 1, n_starts) rms_e of every iterate.
     random_rms: (n_random,) rms_e of uniform random samples at the same number
-    of simulations; random_worst their max; ratio = rms_e / random_worst.
+    of simulations; random_worst their max (inf if one diverged); ratio =
+    rms_e / random_worst (NaN where either is a divergence).
     n_simulations: simulations used by the search (each with its gradient).
     search_s, random_s: wall times [s] (compile included).
+    random_diverged: how many of the random samples diverged.
     """
 
     q: np.ndarray
@@ -108,6 +110,7 @@ class WorstCase(NamedTuple):
     n_simulations: int
     search_s: float
     random_s: float
+    random_diverged: int = 0
 
     def as_dict(self) -> dict:
         """JSON-ready summary; a diverged worst case has rms_e (and ratio) None and status DIVERGED."""
@@ -115,6 +118,7 @@ class WorstCase(NamedTuple):
         return {"rms_e": finite(self.rms_e), "status": self.status, "theta": self.theta.tolist(),
                 "disturbance": {"amplitude": self.amplitude, "omega": self.omega, "phase": self.phase},
                 "random_worst_rms_e": finite(self.random_worst), "ratio_to_random": finite(self.ratio),
+                "random_diverged": self.random_diverged,
                 "n_simulations": self.n_simulations, "best_initial_rms_e": finite(np.nanmax(self.history[0])),
                 "search_s": self.search_s, "random_s": self.random_s}
 
@@ -283,5 +287,8 @@ def _result(hist, stat, pts, random_rms, random_status, box, n_random, search_s,
                      omega=float(box.band[0] + (box.band[1] - box.band[0]) * best_q[4]),
                      phase=float(2 * np.pi * best_q[5]), rms_e=best, status=int(stat[i, j]), history=hist,
                      random_rms=random_rms, random_worst=random_worst,
-                     ratio=best / random_worst if random_worst > 0 else float("nan"),
-                     n_simulations=n_random, search_s=search_s, random_s=random_s)
+                     # a ratio to a divergence (either side) is no number: None in as_dict
+                     ratio=best / random_worst if np.isfinite(best) and np.isfinite(random_worst) and random_worst > 0
+                     else float("nan"),
+                     n_simulations=n_random, search_s=search_s, random_s=random_s,
+                     random_diverged=int(np.sum(~_stable(random_status))))

@@ -281,3 +281,21 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     json.dumps(w.as_dict(), allow_nan=False)
     with pytest.raises(ValueError, match="PID has its own loop"):
         ej.worst_case_search(key, ["arc", "pid"], t_final=T_FINAL)
+
+
+def test_worst_case_ratio_to_a_diverged_random_sample_is_no_number():
+    from ehs_jax.worst_case import _default_box, _result
+
+    box = _default_box(SETUP)
+    hist = np.array([[1e-4, 2e-4], [3e-4, 2.5e-4]])      # (iterations, starts)
+    ok = np.zeros((2, 2), np.int32)
+    pts = np.full((2, 2, 6), 0.5)
+    kw = dict(box=box, n_random=4, search_s=1.0, random_s=1.0)
+    calm = _result(hist, ok, pts, np.array([1e-4, 2e-4, 1.5e-4, 1e-5]), np.zeros(4, np.int32), **kw)
+    assert calm.rms_e == 3e-4 and calm.ratio == pytest.approx(1.5) and calm.random_diverged == 0
+    diverged = np.array([0, int(ej.Status.DIVERGED), 0, 0], np.int32)
+    wild = _result(hist, ok, pts, np.array([1e-4, 2e-4, 1.5e-4, 1e-5]), diverged, **kw)
+    d = wild.as_dict()
+    assert d["random_worst_rms_e"] is None and d["ratio_to_random"] is None and d["random_diverged"] == 1
+    assert d["rms_e"] == pytest.approx(3e-4)
+    json.dumps(d, allow_nan=False)
