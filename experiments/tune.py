@@ -8,8 +8,8 @@ phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
 0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
 |u| <= 30 mA (penalized in the loss against --u-margin x 30 mA, and checked
 on the held-out cases; the loop is not clipped, so a held-out max |u| <=
-u_max is the gains' own doing).  ARC also tunes the initialization filter's
-pole, which sets the start-up transient where most current peaks occur.
+u_max is the gains' own doing).  --tune-filter-pole adds the initialization
+filter's pole, which sets the start-up transient, to ARC's tuned gains.
 
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
@@ -52,7 +52,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 U_MAX = 0.03
-ARC_PARAMS = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma", "filter_pole")
+ARC_PARAMS = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma")
 # fractions of the tuned step (in log-gain space) tried by the safety back-off, largest first
 FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
 
@@ -76,12 +76,14 @@ def _tune_one(controller, args, key, out: Path):
     # rule would reject nearly every PID step: PID may keep up to a quarter of a
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
-    # The peaks of |u| come mostly from the first milliseconds, where the
-    # initialization filter (52) pulls x1d from the resting plant onto the
-    # reference (its jerk grows as filter_pole^2): ARC tunes the pole too.
-    space = ej.gain_space(controller, params=None if controller == "pid" else ARC_PARAMS)
-    # the training batch is small and its worst peak a noisy estimate of the
-    # held-out one: train against a current limit with a margin below u_max
+    # --tune-filter-pole: many peaks of |u| come from the first milliseconds,
+    # where the initialization filter (52) pulls x1d from the resting plant
+    # onto the reference (its jerk grows as filter_pole^2).  --u-margin < 1
+    # trains against a limit below u_max (the small batch's worst peak is a
+    # noisy estimate of the held-out one).  Neither helped in the one run
+    # made with both (README), so both are off by default.
+    params = ARC_PARAMS + ("filter_pole",) if args.tune_filter_pole else ARC_PARAMS
+    space = ej.gain_space(controller, params=None if controller == "pid" else params)
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
                    lr_decay=args.lr_decay, space=space, u_limit=args.u_margin * U_MAX,
                    t_final=args.t_final, max_diverged=max_diverged,
@@ -134,8 +136,9 @@ def main() -> None:
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")
-    ap.add_argument("--u-margin", type=float, default=0.8,
+    ap.add_argument("--u-margin", type=float, default=1.0,
                     help="the training loss's current limit as a fraction of u_max (validation uses u_max)")
+    ap.add_argument("--tune-filter-pole", action="store_true", help="ARC also tunes the initialization filter pole")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
