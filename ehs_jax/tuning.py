@@ -410,8 +410,13 @@ def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases:
     """log(loss) at flat parameters over a batch, and (terms, number of DIVERGED cases)."""
     _, unravel = ravel_pytree(space.encode(base))
     gains = space.decode(unravel(flat), base)
-    d = dyn._replace(gains=gains)
-    metrics = jax.vmap(lambda c: _run_case(st, init, d, c)[0])(cases)
+    # every case decodes its own copy of the parameters: in reverse mode the
+    # cotangent of a parameter shared by a sharded batch would be summed
+    # across devices at every step (a collective per step: measured 12x
+    # slower on 2 CPU devices); per-case copies sum once, after the loop
+    copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
+    metrics = jax.vmap(lambda c, f: _run_case(st, init, dyn._replace(gains=space.decode(unravel(f), base)), c)[0])(
+        cases, copies)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(((metrics.status & int(Status.DIVERGED)) != 0).astype(jnp.int32))
