@@ -224,7 +224,7 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
     return {"cases": n_cases, "steps": steps, "ehs_jax": ours[best], "ehs_jax_stages": best,
             "ehs_jax_by_stages": ours,
             "diffrax": {**theirs, "case_steps_per_s": n_cases * steps / theirs["median_s"]},
-            "max_rel_diff_final_e": float(np.max(np.abs(err - final_e) / np.maximum(np.abs(final_e), 1e-300))),
+            "max_rel_diff_final_e": float(np.nanmax(np.abs(err - final_e) / np.maximum(np.abs(final_e), 1e-300))),
             "ratio_ehs_jax_over_diffrax": theirs["median_s"] / ours[best]["median_s"]}
 
 
