@@ -33,7 +33,6 @@ def combine(dynamic: list, static: Static) -> Any:
     return jax.tree_util.tree_unflatten(static.treedef, leaves)
 
 
-
 def anchor(tree: Any) -> jax.Array:
     """An exact float 0 that depends on every inexact leaf of tree.
 
