@@ -15,8 +15,9 @@ projected onto p >= 0 after each step.
 Stiffness: gains that make the loop too stiff for dt diverge (design notes
 §3).  A step whose batch diverges or whose loss or gradient is not finite is
 rejected and retried from the last accepted point with half the step (a
-backtracking line search along the optimizer's update), so the tuned gains
-are always ones that ran.
+backtracking line search along the optimizer's update; after an accepted
+step the scale doubles back toward 1), so the tuned gains are always ones
+that ran.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, Status, _with_fields
 
-__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "select_validated", "TuneLoss", "TuneResult", "tune", "tuning_cases", "TUNING",
+__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
            "ARC_TUNABLE", "PID_TUNABLE"]
 
@@ -221,6 +222,52 @@ class TuneLoss(NamedTuple):
             out["bound"] = self.bound * jnp.log(ratio)
         out["total"] = sum(out.values())
         return out
+
+
+class PeakScreen(NamedTuple):
+    """The worst start-up current peaks of many cases, as a term of :func:`tune`'s loss.
+
+    The held-out requirement max |u| <= u_max is a maximum over ~1000 plants,
+    and in the tuning benchmark the peaks occur in the first ~0.1 s (the
+    plant starts at rest, unloaded, against d_n and the model mismatch:
+    measured, the 0.1 s maximum over 1024 held-out cases equals the 2 s one
+    at every iterate of a tuning run).  A training batch of 16 sees about its
+    94th percentile, far below the held-out maximum.  So each step also runs
+    ``cases`` fresh cases over ``t_final`` (primal only, cheap at this
+    horizon), and the ``top_k`` of largest max |u| enter the loss, with
+    gradient, as
+
+      weight * mean over the top_k of max(max|u| - u_limit, 0) / u_limit.
+
+    Screened cases that diverge reject the trial (as the batch's do), beyond
+    a tolerance: as many as the starting gains have on the same pool (a pool
+    of ~1000 plants reaches the corner of Omega_theta, heavy load and large
+    |d_n|, where the design notes' gains diverge on 0-3 of 1024, measured),
+    or ``max_diverged``'s fraction of the batch, if more.
+    """
+
+    cases: int = 1024
+    t_final: float = 0.1
+    top_k: int = 8
+    weight: float = 100.0
+
+    def validate(self) -> None:
+        for name in ("cases", "top_k"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"PeakScreen.{name} must be a positive int, got {value!r}")
+        if self.top_k > self.cases:
+            raise ValueError(f"PeakScreen.top_k = {self.top_k} exceeds its {self.cases} screened cases")
+        if not self.t_final > 0:
+            raise ValueError(f"PeakScreen.t_final must be > 0 [s], got {self.t_final!r}")
+        if self.weight < 0:
+            raise ValueError(f"PeakScreen.weight must be >= 0, got {self.weight!r}")
+
+    def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
+        """{"screen_peak", "total"} on the top_k cases' metrics."""
+        stable = (m.status & int(Status.DIVERGED)) == 0  # a diverged run's current is no peak
+        value = self.weight * jnp.mean(jnp.where(stable, jnp.maximum(m.max_u - u_limit, 0.0), 0.0)) / u_limit
+        return {"screen_peak": value, "total": value}
 
 
 # ------------------------------------------------------------------ gains I/O
@@ -406,8 +453,12 @@ class _State(NamedTuple):
     log: dict  # {loss, accepted, grad_norm, step_scale, term_*: list}
 
 
-def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases: Cases):
-    """log(loss) at flat parameters over a batch, and (terms, number of DIVERGED cases)."""
+def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
+    """The loss at flat parameters over a batch, and (terms, number of DIVERGED cases).
+
+    loss: a :class:`TuneLoss` or :class:`PeakScreen` (anything whose
+    ``terms(metrics, gains, gains0, u_limit)`` gives a dict with "total").
+    """
     _, unravel = ravel_pytree(space.encode(base))
     gains = space.decode(unravel(flat), base)
     # every case decodes its own copy of the parameters: in reverse mode the
@@ -420,11 +471,11 @@ def _loss_fn(st, init, space: GainSpace, loss: TuneLoss, dyn, base, flat, cases:
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(((metrics.status & int(Status.DIVERGED)) != 0).astype(jnp.int32))
-    return jnp.log(terms["total"]), (terms, n_diverged)
+    return terms["total"], (terms, n_diverged)
 
 
 def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases):
-    """(log loss, d log loss / d flat, (terms, n_diverged)) by forward or reverse mode."""
+    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode."""
     fn = lambda f: _loss_fn(st, init, space, loss, dyn, base, f, cases)  # noqa: E731
     if gradient == "reverse":
         (value, aux), grad = jax.value_and_grad(fn, has_aux=True)(flat)
@@ -436,6 +487,56 @@ def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases
 
 # static: the loop, the space, the loss and the mode; a second tune() with the same ones reuses the compilation
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4))
+
+
+def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases):
+    """(max |u| [A], DIVERGED?) of every case at flat parameters: :class:`PeakScreen`'s primal pass."""
+    _, unravel = ravel_pytree(space.encode(base))
+    d = dyn._replace(gains=space.decode(unravel(flat), base))
+    m = jax.vmap(lambda c: _run_case(st, init, d, c)[0])(cases)
+    return m.max_u, (m.status & int(Status.DIVERGED)) != 0
+
+
+_screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
+
+
+def _shard(n: int, devices):
+    return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)), PartitionSpec("cases"))
+
+
+def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start):
+    """evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence within tolerance?).
+
+    The step's batch is ``sampler(fold_in(key, step), batch_size)``; a
+    :class:`PeakScreen` (screen_parts = (screen, run, value_and_grad)) adds
+    its term on the top_k of ``sampler(fold_in(fold_in(key, step), 1), cases)``
+    and tolerates as many DIVERGED screened cases as ``start`` (the starting
+    point) has on the same pool, or the batch's tolerated fraction if more.
+    """
+    shard = _shard(batch_size, devices)
+    if screen_parts is not None:
+        screen, screen_run, screen_grad = screen_parts
+        shard_pool, shard_top = _shard(screen.cases, devices), _shard(screen.top_k, devices)
+        allowed = (max_diverged * screen.cases) // batch_size  # the batch's tolerated fraction
+
+    def evaluate(trial, step):
+        k = jax.random.fold_in(key, step)
+        value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, jax.device_put(sampler(k, batch_size),
+                                                                                                 shard)))
+        terms, ok = dict(terms), int(n_diverged) <= max_diverged
+        if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
+            return value, grad, terms, ok
+        pool = jax.device_put(sampler(jax.random.fold_in(k, 1), screen.cases), shard_pool)
+        max_u, diverged = jax.device_get(screen_run(trial, pool))
+        # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
+        # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
+        n_start = int(np.sum(jax.device_get(screen_run(start, pool))[1])) if np.any(diverged) else 0
+        top = np.argsort(np.where(diverged, -np.inf, max_u), kind="stable")[::-1][:screen.top_k]
+        peak, peak_grad, _ = jax.device_get(screen_grad(trial, jax.device_put(pool.take(top), shard_top)))
+        terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
+        return value + peak, grad + peak_grad, terms, ok and int(np.sum(diverged)) <= max(allowed, n_start)
+
+    return evaluate
 
 
 def _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt, scenario,
@@ -481,7 +582,7 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
 def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
-         loss: TuneLoss = TuneLoss(), learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
+         loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "forward",
          max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, dt: float | None = None,
          t_settle: float | None = None, u_limit: float = 0.03, devices=None,
@@ -503,6 +604,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       sampler: (key, n) -> :class:`~ehs_jax.Cases`; default :func:`tuning_cases`.
       space: :class:`GainSpace` (default :func:`gain_space` of the controller).
       loss: :class:`TuneLoss`.  u_limit: the valve's current range [A].
+      screen: a :class:`PeakScreen` adds the worst start-up current peaks of
+        many more cases per step to the loss (default None: off).
       learning_rate, lr_decay, clip_norm: of the default optimizer,
         ``optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))``
         on the gradient of log(loss), with lr a cosine decay from
@@ -536,30 +639,41 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     if (space.kind == "pid") != (controller == "pid"):
         raise ValueError(f"space is for {space.kind!r} gains but controller is {controller!r}")
     loss.validate(space.kind)
+    if screen is not None:
+        if not isinstance(screen, PeakScreen):
+            raise ValueError(f"screen must be a PeakScreen or None, got {screen!r}")
+        screen.validate()
     base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
     t_final = setup.t_final if t_final is None else t_final
     dt = setup.dt if dt is None else dt
 
-    probe = sampler(jax.random.fold_in(key, 0), batch_size)
-    # reverse mode: the dense partials compile 4x faster and run faster transposed (measured)
-    st, init, dyn = prepare_batch(probe, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
-                                  dt=dt, t_settle=t_settle, u_limit=u_limit, checkpoint=gradient == "reverse",
-                                  check_dt=False, partials="dense" if gradient == "reverse" else "sparse")
+    def prepare(n, horizon, settle):
+        # reverse mode: the dense partials compile 4x faster and run faster transposed (measured)
+        return prepare_batch(sampler(jax.random.fold_in(key, 0), n), controller, gains=base, setup=setup,
+                             scenario=scenario, t_final=horizon, dt=dt, t_settle=settle, u_limit=u_limit,
+                             checkpoint=gradient == "reverse", check_dt=False,
+                             partials="dense" if gradient == "reverse" else "sparse")
+
+    st, init, dyn = prepare(batch_size, t_final, t_settle)
     space.check(base)
     flat0, unravel = ravel_pytree(space.encode(base))
     value_and_grad = functools.partial(_value_and_grad, st, init, space, loss, gradient, dyn, base)
+    screen_parts = None
+    if screen is not None:
+        st_s, init_s, dyn_s = prepare(screen.top_k, screen.t_final, None)
+        screen_parts = (screen, functools.partial(_screen, st_s, init_s, space, dyn_s, base),
+                        functools.partial(_value_and_grad, st_s, init_s, space, screen, gradient, dyn_s, base))
     if not 0 < lr_decay <= 1:
         raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
-    devices = devices_dividing(batch_size, devices)
-    shard = NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases"))
+    evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, devices, max_diverged, flat0)
 
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
                      scenario, base)
     config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
-                  u_limit=u_limit, t_settle=t_settle)
+                  u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)
@@ -570,8 +684,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     bar = progress_bar(n_steps, f"tune {controller}", progress)
     bar.update(min(state.step, n_steps))
     while state.step < n_steps:
-        state = _tune_step(state, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
-                           max_backtracks, max_diverged)
+        state = _tune_step(state, evaluate, opt, space, unravel, max_backtracks)
         state.log["wall_s"] = time.perf_counter() - start
         last = state.log["loss"][-1]
         bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
@@ -598,13 +711,17 @@ def _project_flat(flat, space: GainSpace, unravel):
     return ravel_pytree(space.project(unravel(flat)))[0]
 
 
-def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key, batch_size, shard,
-               max_backtracks, max_diverged) -> _State:
-    """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack."""
+def _tune_step(state: _State, evaluate, opt, space, unravel, max_backtracks) -> _State:
+    """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack.
+
+    evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence
+    tolerated?) (:func:`_evaluator`); the optimizer descends log(loss).
+    """
     trial = _project_flat(state.p + state.scale * state.update, space, unravel)
-    cases = jax.device_put(sampler(jax.random.fold_in(key, state.step), batch_size), shard)
-    value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, cases))
-    ok = np.isfinite(value) and bool(np.all(np.isfinite(grad))) and int(n_diverged) <= max_diverged
+    total, total_grad, terms, tolerated = evaluate(trial, state.step)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value, grad = np.log(total), np.asarray(total_grad) / total  # the gradient of log(loss): scale-free
+    ok = bool(np.isfinite(value)) and bool(np.all(np.isfinite(grad))) and bool(tolerated)
     log = {k: (list(v) if isinstance(v, list) else {n: list(s) for n, s in v.items()} if isinstance(v, dict) else v)
            for k, v in state.log.items()}
     log["accepted"].append(bool(ok))
@@ -618,7 +735,9 @@ def _tune_step(state: _State, value_and_grad, opt, space, unravel, sampler, key,
     if ok:
         with jax.numpy_dtype_promotion("standard"):  # optax mixes Python floats and int32 counts
             update, opt_state = opt.update(jnp.asarray(grad), state.opt_state, trial)
-        return _State(state.step + 1, trial, opt_state, update, 1.0, 0, log)
+        # the step that was accepted only after halving grows back gradually (x2 per accepted
+        # step), instead of retrying the full update that just failed
+        return _State(state.step + 1, trial, opt_state, update, min(1.0, 2.0 * state.scale), 0, log)
     if state.backtracks + 1 >= max_backtracks:  # give up this direction: re-evaluate the accepted point
         return _State(state.step + 1, state.p, state.opt_state, jnp.zeros_like(state.update), 1.0, 0, log)
     return _State(state.step + 1, state.p, state.opt_state, state.update, 0.5 * state.scale,

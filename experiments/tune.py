@@ -11,6 +11,12 @@ on the held-out cases; the loop is not clipped, so a held-out max |u| <=
 u_max is the gains' own doing).  --tune-filter-pole adds the initialization
 filter's pole, which sets the start-up transient, to ARC's tuned gains.
 
+The held-out max |u| is a maximum over 1024 plants, and the peaks occur in
+the first 0.1 s, so every step also screens --screen-cases fresh cases over
+--screen-horizon (ej.PeakScreen: a primal run, cheap at that horizon) and
+puts the --screen-top-k worst peaks, with gradient, into the loss; a trial
+may not diverge on more screened plants than the starting gains do.
+
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
 steps.  Every training step draws a fresh batch of --cases cases from the
@@ -84,10 +90,15 @@ def _tune_one(controller, args, key, out: Path):
     # made with both (README), so both are off by default.
     params = ARC_PARAMS + ("filter_pole",) if args.tune_filter_pole else ARC_PARAMS
     space = ej.gain_space(controller, params=None if controller == "pid" else params)
+    # the held-out max |u| is a maximum over 1024 plants, reached in the first
+    # 0.1 s: screen as many fresh cases per step over that start-up (ej.PeakScreen)
+    screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
+                            weight=args.peak) if args.screen_cases else None)
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
                    lr_decay=args.lr_decay, space=space, u_limit=args.u_margin * U_MAX,
                    t_final=args.t_final, max_diverged=max_diverged,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
+                   screen=screen,
                    checkpoint_path=out / f"{controller}_checkpoint.npz", checkpoint_every=args.checkpoint_every,
                    resume=args.resume, progress=True)
 
@@ -129,15 +140,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("results/tune"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--t-final", type=float, default=2.0, help="horizon [s]; errors count after t_final / 2")
-    ap.add_argument("--lr", type=float, default=0.4, help="Adam step in log-gain units")
+    ap.add_argument("--lr", type=float, default=0.3, help="Adam step in log-gain units")
     ap.add_argument("--lr-decay", type=float, default=0.1,
                     help="final learning rate as a fraction of --lr (cosine decay; 1 = constant)")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")
-    ap.add_argument("--u-margin", type=float, default=1.0,
+    ap.add_argument("--u-margin", type=float, default=0.9,
                     help="the training loss's current limit as a fraction of u_max (validation uses u_max)")
+    ap.add_argument("--screen-cases", type=int, default=1024,
+                    help="fresh cases screened per step for the worst start-up peaks of |u| (0: off)")
+    ap.add_argument("--screen-horizon", type=float, default=0.1, help="screened horizon [s]")
+    ap.add_argument("--screen-top-k", type=int, default=8, help="worst screened peaks in the loss (weight --peak)")
     ap.add_argument("--tune-filter-pole", action="store_true", help="ARC also tunes the initialization filter pole")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")

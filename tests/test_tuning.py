@@ -203,18 +203,49 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
 
 
 def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
-    # _tune_step's decision alone, on a stub gradient that reports one diverged case
+    # the evaluation's tolerance and _tune_step's decision alone, on a stub gradient that reports one diverged case
     space = ej.gain_space("arc", params=("kp", "k2"))
     flat, unravel = ravel_pytree(space.encode(gains))
     opt = tuning.optax.sgd(0.1)
-    stub = lambda trial, cases: (jnp.log(2.0), jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1))  # noqa: E731
+    stub = lambda trial, cases: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1))  # noqa: E731
     state = tuning._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
-    args = (stub, opt, space, unravel, lambda key, n: jnp.zeros(n), jax.random.key(0), 2, None, 6)
-    strict, tolerant = (tuning._tune_step(state, *args, m) for m in (0, 1))
+    strict, tolerant = (tuning._tune_step(state, tuning._evaluator(stub, None, lambda key, n: jnp.zeros(n),
+                                                                   jax.random.key(0), 2, None, m, flat),
+                                          opt, space, unravel, 6) for m in (0, 1))
     assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
     assert tolerant.log["accepted"] == [True] and tolerant.log["loss"] == [pytest.approx(2.0)]
+    # Adam/SGD see the gradient of log(loss): 2 / 2
     np.testing.assert_allclose(tolerant.update, -0.1 * np.ones(2))
+
+
+def test_peak_screen_term_and_options(gains):
+    status = jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32)
+    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(8)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
+    terms = ej.PeakScreen(top_k=3, weight=10.0).terms(m, gains, gains, 0.03)
+    # mean excess over the top_k, a diverged run's current excluded
+    assert terms["screen_peak"] == pytest.approx(10.0 * (0.006 / 3) / 0.03) and terms["total"] == terms["screen_peak"]
+    for bad, match in ((dict(cases=0), "cases"), (dict(top_k=5, cases=4), "exceeds"), (dict(t_final=0.0), "t_final"),
+                       (dict(weight=-1.0), "weight")):
+        with pytest.raises(ValueError, match=match):
+            ej.PeakScreen(**bad).validate()
+    with pytest.raises(ValueError, match="PeakScreen"):
+        ej.tune(jax.random.key(0), screen=dict(cases=4))
+
+
+def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
+    # 4 screened cases over 0.01 s, the 2 worst enter the loss; checked against run_batch on the same pool
+    screen = ej.PeakScreen(cases=4, t_final=0.01, top_k=2, weight=3.0)
+    u_limit = 0.002
+    key = jax.random.key(21)
+    res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit))
+    pool = ej.tuning_cases(jax.random.fold_in(jax.random.fold_in(key, 0), 1), 4)
+    direct = ej.run_batch(pool, "arc", gains=res.initial_gains, scenario=SMOOTH, t_final=0.01, t_settle=0.005)
+    worst = np.sort(np.asarray(direct.metrics.max_u))[::-1][:2]
+    assert np.all(worst > u_limit)
+    expected = 3.0 * np.mean(worst - u_limit) / u_limit
+    assert res.terms["screen_peak"][0] == pytest.approx(expected, rel=1e-9)
+    assert res.loss[0] == pytest.approx(sum(res.terms[k][0] for k in res.terms), rel=1e-12)
 
 
 def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
