@@ -233,6 +233,30 @@ def test_peak_screen_term_and_options(gains):
         ej.tune(jax.random.key(0), screen=dict(cases=4))
 
 
+def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_divergence():
+    # _evaluator's logic on stubs: the pool is arange(4) (so a sub-batch names its cases), the start
+    # diverges on case 3, a trial on the cases given; the screen's gradient stub returns the sum of its cases
+    start, trial = jnp.zeros(2), jnp.ones(2)
+    max_u = jnp.array([0.01, 0.05, 0.02, 0.04])
+
+    def evaluate(trial_diverges):
+        def screen_run(flat, pool):
+            diverged = np.isin(np.arange(4), [3] if float(flat[0]) == 0.0 else trial_diverges)
+            return max_u, jnp.asarray(diverged)
+
+        screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
+        main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
+        parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
+        sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
+        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, None, 0, start)(trial, 0)
+
+    value, grad, terms, ok = evaluate([0])
+    # the two largest peaks among the stable cases 1-3 are cases 1 and 3
+    assert ok and value == pytest.approx(2.0 + 4.0) and terms["screen_peak"] == pytest.approx(4.0)
+    np.testing.assert_allclose(grad, 1.5)
+    assert evaluate([3])[3] and not evaluate([0, 3])[3]  # as many diverged as the start: tolerated; more: not
+
+
 def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
     # 4 screened cases over 0.01 s, the 2 worst enter the loss; checked against run_batch on the same pool
     screen = ej.PeakScreen(cases=4, t_final=0.01, top_k=2, weight=3.0)
