@@ -82,12 +82,11 @@ def _tune_one(controller, args, key, out: Path):
     # rule would reject nearly every PID step: PID may keep up to a quarter of a
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
-    # --tune-filter-pole: many peaks of |u| come from the first milliseconds,
-    # where the initialization filter (52) pulls x1d from the resting plant
-    # onto the reference (its jerk grows as filter_pole^2).  --u-margin < 1
-    # trains against a limit below u_max (the small batch's worst peak is a
-    # noisy estimate of the held-out one).  Neither helped in the one run
-    # made with both (README), so both are off by default.
+    # --tune-filter-pole: the peaks of |u| sit in the first milliseconds, where
+    # the initialization filter (52) pulls x1d from the resting plant onto the
+    # reference; measured, its pole barely moves them (README), so it is off by
+    # default.  --u-margin < 1 trains against a limit below u_max: the screened
+    # pool's maximum is an estimate of the held-out one, not a bound.
     params = ARC_PARAMS + ("filter_pole",) if args.tune_filter_pole else ARC_PARAMS
     space = ej.gain_space(controller, params=None if controller == "pid" else params)
     # the held-out max |u| is a maximum over 1024 plants, reached in the first
