@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import re
 
-__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing"]
+__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -76,3 +76,11 @@ def devices_dividing(n: int, devices=None) -> list:
     while n % len(devices):
         devices = devices[:-1]
     return devices
+
+
+def case_sharding(n: int, devices=None):
+    """A NamedSharding of a leading case axis of length n over :func:`devices_dividing` (n, devices)."""
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)), PartitionSpec("cases"))

@@ -34,13 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
-from .batch import Scenario, _run_case, prepare_batch, summarize
+from .batch import Scenario, _batch_impl, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, sample_cases
-from .devices import devices_dividing
+from .devices import case_sharding
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, Status, _with_fields
@@ -437,8 +436,7 @@ class TuneResult(NamedTuple):
         """The gains of step ``step``'s trial point (accepted or not)."""
         if self.trials is None or not 0 <= step < len(self.trials):
             raise ValueError(f"no trial point recorded for step {step!r}")
-        _, unravel = ravel_pytree(self.space.encode(self.initial_gains))
-        return jax.device_get(self.space.decode(unravel(jnp.asarray(self.trials[step])), self.initial_gains))
+        return jax.device_get(_decode(self.space, self.initial_gains, jnp.asarray(self.trials[step])))
 
 
 class _State(NamedTuple):
@@ -453,20 +451,25 @@ class _State(NamedTuple):
     log: dict  # {loss, accepted, grad_norm, step_scale, term_*: list}
 
 
+def _decode(space: GainSpace, base, flat):
+    """The gains at flat (raveled) tuning parameters, the untuned fields those of base."""
+    _, unravel = ravel_pytree(space.encode(base))
+    return space.decode(unravel(flat), base)
+
+
 def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
     """The loss at flat parameters over a batch, and (terms, number of DIVERGED cases).
 
     loss: a :class:`TuneLoss` or :class:`PeakScreen` (anything whose
     ``terms(metrics, gains, gains0, u_limit)`` gives a dict with "total").
     """
-    _, unravel = ravel_pytree(space.encode(base))
-    gains = space.decode(unravel(flat), base)
+    gains = _decode(space, base, flat)
     # every case decodes its own copy of the parameters: in reverse mode the
     # cotangent of a parameter shared by a sharded batch would be summed
     # across devices at every step (a collective per step: measured 12x
     # slower on 2 CPU devices); per-case copies sum once, after the loop
     copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
-    metrics = jax.vmap(lambda c, f: _run_case(st, init, dyn._replace(gains=space.decode(unravel(f), base)), c)[0])(
+    metrics = jax.vmap(lambda c, f: _run_case(st, init, dyn._replace(gains=_decode(space, base, f)), c)[0])(
         cases, copies)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
@@ -491,17 +494,11 @@ _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4))
 
 def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases):
     """(max |u| [A], DIVERGED?) of every case at flat parameters: :class:`PeakScreen`'s primal pass."""
-    _, unravel = ravel_pytree(space.encode(base))
-    d = dyn._replace(gains=space.decode(unravel(flat), base))
-    m = jax.vmap(lambda c: _run_case(st, init, d, c)[0])(cases)
+    m = _batch_impl(st, init, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
     return m.max_u, (m.status & int(Status.DIVERGED)) != 0
 
 
 _screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
-
-
-def _shard(n: int, devices):
-    return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)), PartitionSpec("cases"))
 
 
 def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start):
@@ -513,10 +510,10 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devi
     and tolerates as many DIVERGED screened cases as ``start`` (the starting
     point) has on the same pool, or the batch's tolerated fraction if more.
     """
-    shard = _shard(batch_size, devices)
+    shard = case_sharding(batch_size, devices)
     if screen_parts is not None:
         screen, screen_run, screen_grad = screen_parts
-        shard_pool, shard_top = _shard(screen.cases, devices), _shard(screen.top_k, devices)
+        shard_pool, shard_top = case_sharding(screen.cases, devices), case_sharding(screen.top_k, devices)
         allowed = (max_diverged * screen.cases) // batch_size  # the batch's tolerated fraction
 
     def evaluate(trial, step):

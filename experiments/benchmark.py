@@ -48,7 +48,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
-from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from ehs_jax import batch, tuning  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
@@ -84,8 +83,7 @@ def _timed(fn, repeats: int) -> dict:
 
 
 def _sharded(tree, n: int):
-    devices = ej.devices_dividing(n)
-    return jax.device_put(tree, NamedSharding(Mesh(np.array(devices), ("cases",)), PartitionSpec("cases")))
+    return jax.device_put(tree, ej.case_sharding(n))
 
 
 def peak(repeats: int, n: int) -> dict:
