@@ -100,7 +100,7 @@ class BatchResult(NamedTuple):
     @property
     def unstable(self) -> np.ndarray:
         """(n,) bool: the case diverged (Status.DIVERGED)."""
-        return (np.asarray(self.metrics.status) & int(Status.DIVERGED)) != 0
+        return np.asarray(self.metrics.diverged)
 
     def summary(self, percentiles=(50, 95, 100)) -> dict:
         """Percentiles of the metrics over the stable cases; see :func:`summarize`."""
@@ -125,7 +125,7 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
     cases whose |P_L| reached Ps.  Non-finite statistics are None.
     """
     status = np.asarray(metrics.status)
-    stable = (status & int(Status.DIVERGED)) == 0
+    stable = ~np.asarray(metrics.diverged)
     out = {name: _percentiles(np.asarray(getattr(metrics, name))[stable], percentiles)
            for name in CaseMetrics._fields if name != "status"}
     out.update(n=int(status.size), unstable=int(np.sum(~stable)),

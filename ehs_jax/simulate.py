@@ -74,6 +74,10 @@ class CaseMetrics(NamedTuple):
       measure of how far u leaves the valve's range (tuning penalizes it).
     max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
       theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
+    max_pressure: max over the run of |P_L| / P_s of the true plant: the
+      actuator's force headroom.  Near 1 the valve's flow gain sqrt(P_s - |P_L|)
+      vanishes, the law's inversion of it asks for ever more current and the
+      loop stiffens (a run that gets there at a too large dt diverges).
     status: int32 :class:`Status` bits.  Metrics of a DIVERGED run describe it
       up to the failure only.
     """
@@ -86,7 +90,13 @@ class CaseMetrics(NamedTuple):
     sat_frac: Array
     u_excess: Array
     max_V4_ratio: Array
+    max_pressure: Array
     status: Array
+
+    @property
+    def diverged(self) -> Array:
+        """Bool per case: the run diverged (:attr:`Status.DIVERGED`)."""
+        return (self.status & int(Status.DIVERGED)) != 0
 
 
 class Solution(NamedTuple):
@@ -334,6 +344,7 @@ class _Acc(NamedTuple):
     sum_excess2: Array
     n_all: Array
     max_ratio: Array
+    max_pressure: Array
     last_e: Array
 
 
@@ -351,7 +362,8 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
                 jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
                 acc.sum_u2 + rec.u ** 2, acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype),
                 acc.sum_excess2 + jnp.maximum(abs_u - dyn.u_limit, 0.0) ** 2, acc.n_all + 1.0,
-                jnp.maximum(acc.max_ratio, ratio), abs_e)
+                jnp.maximum(acc.max_ratio, ratio), jnp.maximum(acc.max_pressure, jnp.abs(rec.x[2]) / dyn.plant.Ps),
+                abs_e)
 
 
 def _metrics(acc: _Acc, status: Array, law: str) -> CaseMetrics:
@@ -359,7 +371,7 @@ def _metrics(acc: _Acc, status: Array, law: str) -> CaseMetrics:
     return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
                        final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
                        sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
-                       max_V4_ratio=ratio, status=status)
+                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, status=status)
 
 
 def _safe_sqrt(x: Array) -> Array:

@@ -153,6 +153,16 @@ def _hashable(scale):
 
 # ------------------------------------------------------------------ loss
 
+def _check_pressure_limit(owner: str, limit) -> None:
+    if limit is not None and not 0 < limit < 1:
+        raise ValueError(f"{owner}.pressure_limit must be in (0, 1) (a fraction of P_s), got {limit!r}")
+
+
+def _pressure_excess(m: CaseMetrics, limit: float) -> Array:
+    """(n,) max(max_pressure - limit, 0) / (1 - limit): 1 where |P_L| reached P_s; 0 for DIVERGED cases."""
+    return jnp.where(m.diverged, 0.0, jnp.maximum(m.max_pressure - limit, 0.0) / (1.0 - limit))
+
+
 class TuneLoss(NamedTuple):
     """The tuning loss over a batch of cases, in micrometres of tracking error.
 
@@ -166,7 +176,10 @@ class TuneLoss(NamedTuple):
         ultimate bound on V4, tightened along with the measured error (ARC only);
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
         worst case's peak current, which the RMS-type saturation term lets
-        through (it is brief).
+        through (it is brief);
+      pressure * mean(max(max_pressure - pressure_limit, 0) / (1 - pressure_limit)),
+        max_pressure the run's max |P_L| / P_s: keeps the actuator's force
+        headroom (near P_s the loop stiffens and diverges at the benchmark's dt).
     A DIVERGED case enters R with rms_e = ``diverged_rms`` [m], a constant
     (no gradient: its truncated run says nothing about the gains); whether a
     step with such cases is accepted at all is :func:`tune`'s ``max_diverged``.
@@ -181,15 +194,18 @@ class TuneLoss(NamedTuple):
     e_scale: float = 1e-6
     peak: float = 0.0
     diverged_rms: float = 1e-2
+    pressure: float = 0.0
+    pressure_limit: float = 0.9
 
     def validate(self, kind: str) -> None:
         if self.reduction not in ("mean", "cvar", "max"):
             raise ValueError(f"TuneLoss.reduction must be 'mean', 'cvar' or 'max', got {self.reduction!r}")
         if not 0 <= self.alpha < 1:
             raise ValueError(f"TuneLoss.alpha must be in [0, 1), got {self.alpha!r}")
-        for name in ("effort", "saturation", "bound", "peak"):
+        for name in ("effort", "saturation", "bound", "peak", "pressure"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TuneLoss.{name} must be >= 0, got {getattr(self, name)!r}")
+        _check_pressure_limit("TuneLoss", self.pressure_limit)
         for name in ("e_scale", "diverged_rms"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TuneLoss.{name} must be > 0, got {getattr(self, name)!r}")
@@ -207,7 +223,7 @@ class TuneLoss(NamedTuple):
 
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
         """{name: scalar} of the loss's parts; "total" is their sum."""
-        diverged = (m.status & int(Status.DIVERGED)) != 0
+        diverged = m.diverged
         rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), m.rms_e)
         out = {"error": self.reduce(rms_e) / self.e_scale}
         if self.effort:
@@ -216,6 +232,8 @@ class TuneLoss(NamedTuple):
             out["saturation"] = self.saturation * jnp.mean(m.u_excess) / u_limit
         if self.peak:
             out["peak"] = self.peak * jnp.max(jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
+        if self.pressure:
+            out["pressure"] = self.pressure * jnp.mean(_pressure_excess(m, self.pressure_limit))
         if self.bound:
             ratio = (gains.eps_V / gains.lambda_V) / (gains0.eps_V / gains0.lambda_V)
             out["bound"] = self.bound * jnp.log(ratio)
@@ -224,7 +242,7 @@ class TuneLoss(NamedTuple):
 
 
 class PeakScreen(NamedTuple):
-    """The worst start-up current peaks of many cases, as a term of :func:`tune`'s loss.
+    """The worst start-up peaks of many cases, as a term of :func:`tune`'s loss.
 
     The held-out requirement max |u| <= u_max is a maximum over ~1000 plants,
     and in the tuning benchmark the peaks occur in the first ~0.1 s (the
@@ -233,22 +251,31 @@ class PeakScreen(NamedTuple):
     at every iterate of a tuning run).  A training batch of 16 sees about its
     94th percentile, far below the held-out maximum.  So each step also runs
     ``cases`` fresh cases over ``t_final`` (primal only, cheap at this
-    horizon), and the ``top_k`` of largest max |u| enter the loss, with
-    gradient, as
+    horizon), and the ``top_k`` cases of largest score
+    max|u| / u_limit + pressure excess enter the loss, with gradient, as
 
-      weight * mean over the top_k of max(max|u| - u_limit, 0) / u_limit.
+      weight * mean over the top_k of [max(max|u| - u_limit, 0) / u_limit
+                                       + max(max_pressure - pressure_limit, 0) / (1 - pressure_limit)].
+
+    The pressure part (``pressure_limit`` None: none) watches the same
+    start-up from the actuator's side: at the heavy-load, large-|d_n| corner
+    of Omega_theta the planned catch-up of trajectory initialization can ask
+    for more force than A P_s; there |P_L| -> P_s, the law's inversion of
+    the valve's vanishing flow gain stiffens the loop, and the run diverges
+    at the benchmark's dt (measured on the held-out case that did).
 
     Screened cases that diverge reject the trial (as the batch's do), beyond
     a tolerance: as many as the starting gains have on the same pool (a pool
-    of ~1000 plants reaches the corner of Omega_theta, heavy load and large
-    |d_n|, where the design notes' gains diverge on 0-3 of 1024, measured),
-    or ``max_diverged``'s fraction of the batch, if more.
+    of ~1000 plants reaches that corner, where the design notes' gains
+    diverge on 0-3 of 1024, measured), or ``max_diverged``'s fraction of
+    the batch, if more.
     """
 
     cases: int = 1024
     t_final: float = 0.1
     top_k: int = 8
     weight: float = 100.0
+    pressure_limit: float | None = 0.9
 
     def validate(self) -> None:
         for name in ("cases", "top_k"):
@@ -261,11 +288,19 @@ class PeakScreen(NamedTuple):
             raise ValueError(f"PeakScreen.t_final must be > 0 [s], got {self.t_final!r}")
         if self.weight < 0:
             raise ValueError(f"PeakScreen.weight must be >= 0, got {self.weight!r}")
+        _check_pressure_limit("PeakScreen", self.pressure_limit)
+
+    def _pressure(self, m: CaseMetrics):
+        return 0.0 if self.pressure_limit is None else _pressure_excess(m, self.pressure_limit)
+
+    def score(self, m: CaseMetrics, u_limit: float) -> Array:
+        """(n,) what ranks the pool: max|u| / u_limit + pressure excess; -inf for DIVERGED cases."""
+        return jnp.where(m.diverged, -jnp.inf, m.max_u / u_limit + self._pressure(m))
 
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
-        """{"screen_peak", "total"} on the top_k cases' metrics."""
-        stable = (m.status & int(Status.DIVERGED)) == 0  # a diverged run's current is no peak
-        value = self.weight * jnp.mean(jnp.where(stable, jnp.maximum(m.max_u - u_limit, 0.0), 0.0)) / u_limit
+        """{"screen_peak", "total"} on the top_k cases' metrics (a diverged run's peaks count 0)."""
+        current = jnp.where(m.diverged, 0.0, jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
+        value = self.weight * jnp.mean(current + self._pressure(m))
         return {"screen_peak": value, "total": value}
 
 
@@ -306,10 +341,12 @@ def load_gains(path):
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
-    """mean_rms_e, p95_rms_e, max_rms_e [m] and max_u [A] over stable cases (None if none), n_unstable, n."""
+    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / P_s) over stable
+    cases (None if none), n_unstable, n."""
     s = summarize(metrics)
     return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
-            "max_u": s["max_u"]["max"], "n_unstable": s["unstable"], "n": s["n"]}
+            "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_unstable": s["unstable"],
+            "n": s["n"]}
 
 
 # ------------------------------------------------------------------ safety back-off
@@ -473,7 +510,7 @@ def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
         cases, copies)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
-    n_diverged = jnp.sum(((metrics.status & int(Status.DIVERGED)) != 0).astype(jnp.int32))
+    n_diverged = jnp.sum(metrics.diverged.astype(jnp.int32))
     return terms["total"], (terms, n_diverged)
 
 
@@ -492,16 +529,16 @@ def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4))
 
 
-def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases):
-    """(max |u| [A], DIVERGED?) of every case at flat parameters: :class:`PeakScreen`'s primal pass."""
-    m = _batch_impl(st, init, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
-    return m.max_u, (m.status & int(Status.DIVERGED)) != 0
+def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases) -> CaseMetrics:
+    """Every case's metrics at flat parameters: :class:`PeakScreen`'s primal pass."""
+    return _batch_impl(st, init, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
 
 
 _screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
 
 
-def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start):
+def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start,
+               u_limit: float):
     """evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence within tolerance?).
 
     The step's batch is ``sampler(fold_in(key, step), batch_size)``; a
@@ -524,11 +561,12 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devi
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
         pool = jax.device_put(sampler(jax.random.fold_in(k, 1), screen.cases), shard_pool)
-        max_u, diverged = jax.device_get(screen_run(trial, pool))
+        m = jax.device_get(screen_run(trial, pool))
+        diverged = np.asarray(m.diverged)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
         # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
-        n_start = int(np.sum(jax.device_get(screen_run(start, pool))[1])) if np.any(diverged) else 0
-        top = np.argsort(np.where(diverged, -np.inf, max_u), kind="stable")[::-1][:screen.top_k]
+        n_start = int(np.sum(jax.device_get(screen_run(start, pool)).diverged)) if np.any(diverged) else 0
+        top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
         peak, peak_grad, _ = jax.device_get(screen_grad(trial, jax.device_put(pool.take(top), shard_top)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
         return value + peak, grad + peak_grad, terms, ok and int(np.sum(diverged)) <= max(allowed, n_start)
@@ -665,7 +703,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
-    evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, devices, max_diverged, flat0)
+    evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, devices, max_diverged, flat0,
+                          u_limit)
 
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
                      scenario, base)

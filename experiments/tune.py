@@ -8,14 +8,20 @@ phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
 0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
 |u| <= 30 mA (penalized in the loss against --u-margin x 30 mA, and checked
 on the held-out cases; the loop is not clipped, so a held-out max |u| <=
-u_max is the gains' own doing).  --tune-filter-pole adds the initialization
-filter's pole, which sets the start-up transient, to ARC's tuned gains.
+u_max is the gains' own doing).  ARC also tunes the initialization filter's
+pole (--no-tune-filter-pole: not), which sets the start-up transient.
 
 The held-out max |u| is a maximum over 1024 plants, and the peaks occur in
 the first 0.1 s, so every step also screens --screen-cases fresh cases over
 --screen-horizon (ej.PeakScreen: a primal run, cheap at that horizon) and
 puts the --screen-top-k worst peaks, with gradient, into the loss; a trial
-may not diverge on more screened plants than the starting gains do.
+may not diverge on more screened plants than the starting gains do.  The
+screen also watches the actuator's force headroom, max |P_L| / P_s above
+--pressure-limit: at the heavy-load, large-|d_n| corner of Omega_theta the
+filter's catch-up from rest onto the reference can ask for more force than
+A P_s, and there the loop stiffens and diverges at dt (measured: the
+design notes' pole 40 diverges on 8 of 8192 plants with the earlier tuned
+gains, pole 20 on none; README).
 
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
@@ -73,7 +79,8 @@ def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
     summary = ej.heldout_summary(res.metrics)
     summary["wall_s"] = res.wall_s
     print(f"  {label:<28} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  p95 {_fmt(summary['p95_rms_e'], 1e6)} um"
-          f"  max|u| {_fmt(summary['max_u'], 1e3)} mA  unstable {summary['n_unstable']}/{summary['n']}")
+          f"  max|u| {_fmt(summary['max_u'], 1e3)} mA  max|P_L|/P_s {_fmt(summary['max_pressure'], 1)}"
+          f"  unstable {summary['n_unstable']}/{summary['n']}")
     return summary, np.asarray(res.metrics.rms_e)
 
 
@@ -82,17 +89,17 @@ def _tune_one(controller, args, key, out: Path):
     # rule would reject nearly every PID step: PID may keep up to a quarter of a
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
-    # --tune-filter-pole: the peaks of |u| sit in the first milliseconds, where
-    # the initialization filter (52) pulls x1d from the resting plant onto the
-    # reference; measured, its pole barely moves them (README), so it is off by
-    # default.  --u-margin < 1 trains against a limit below u_max: the screened
+    # the filter pole barely moves the current peaks (README) but sets how hard the
+    # start-up catch-up pushes the actuator: the screen's pressure term is its
+    # gradient.  --u-margin < 1 trains against a limit below u_max: the screened
     # pool's maximum is an estimate of the held-out one, not a bound.
     params = ARC_PARAMS + ("filter_pole",) if args.tune_filter_pole else ARC_PARAMS
     space = ej.gain_space(controller, params=None if controller == "pid" else params)
     # the held-out max |u| is a maximum over 1024 plants, reached in the first
     # 0.1 s: screen as many fresh cases per step over that start-up (ej.PeakScreen)
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
-                            weight=args.peak) if args.screen_cases else None)
+                            weight=args.peak, pressure_limit=args.pressure_limit or None)
+              if args.screen_cases else None)
     return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
                    lr_decay=args.lr_decay, space=space, u_limit=args.u_margin * U_MAX,
                    t_final=args.t_final, max_diverged=max_diverged,
@@ -152,7 +159,10 @@ def main() -> None:
                     help="fresh cases screened per step for the worst start-up peaks of |u| (0: off)")
     ap.add_argument("--screen-horizon", type=float, default=0.1, help="screened horizon [s]")
     ap.add_argument("--screen-top-k", type=int, default=8, help="worst screened peaks in the loss (weight --peak)")
-    ap.add_argument("--tune-filter-pole", action="store_true", help="ARC also tunes the initialization filter pole")
+    ap.add_argument("--pressure-limit", type=float, default=0.9,
+                    help="screened max |P_L| / P_s above which the loss grows (weight --peak; 0: off)")
+    ap.add_argument("--tune-filter-pole", action=argparse.BooleanOptionalAction, default=True,
+                    help="ARC also tunes the initialization filter pole")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
@@ -185,7 +195,8 @@ def main() -> None:
         for t in tried:
             where = f"step {t['step']}" if "step" in t else f"fraction {t['fraction']:.2f}"
             print(f"  {where}: unstable {t['n_unstable']}/{t['n']}, over stable cases "
-                  f"max|u| {_fmt(t['max_u'], 1e3)} mA, mean rms_e {_fmt(t['mean_rms_e'], 1e6)} um")
+                  f"max|u| {_fmt(t['max_u'], 1e3)} mA, max|P_L|/P_s {_fmt(t['max_pressure'], 1)}, "
+                  f"mean rms_e {_fmt(t['mean_rms_e'], 1e6)} um")
         tuned = bo.gains
         print(f"{controller.upper()}: held-out after")
         after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, tuned, args.t_final, label="tuned")

@@ -157,6 +157,9 @@ def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_res
     ratio = np.asarray(sol.V4)[1:] / np.asarray(sol.V4_bound)[1:]
     np.testing.assert_allclose(m.max_V4_ratio[1], np.max(ratio), rtol=1e-10)
     assert float(m.max_V4_ratio[1]) <= 1.0  # Theorem 1 A on a matched case
+    ps = float(drift_cases.case(1).plant.Ps)
+    np.testing.assert_allclose(m.max_pressure[1], np.max(np.abs(np.asarray(sol.x)[:, 2])) / ps, rtol=1e-12)
+    assert 0 < float(m.max_pressure[1]) < 1
 
 
 def test_drift_changes_the_true_plant(drift_cases):
@@ -171,7 +174,8 @@ def test_unstable_cases_are_counted_never_dropped(drift_cases):
     # a tiny divergence threshold flags the cases whose transient error exceeds it
     res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE,
                        divergence_threshold=5e-3)
-    flagged = (res.metrics.status & int(ej.Status.DIVERGED)) != 0
+    flagged = np.asarray(res.metrics.diverged)
+    assert np.array_equal(flagged, (res.metrics.status & int(ej.Status.DIVERGED)) != 0)
     assert 0 < flagged.sum() < 3, res.metrics
     s = res.summary()
     assert s["unstable"] == int(flagged.sum()) and s["n"] == 3

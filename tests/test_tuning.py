@@ -62,19 +62,26 @@ def test_bad_tuning_configuration_is_refused(gains):
         ej.tune(jax.random.key(0), max_diverged=-1)
     with pytest.raises(ValueError, match="diverged_rms"):
         ej.TuneLoss(diverged_rms=0.0).validate("arc")
+    with pytest.raises(ValueError, match="pressure_limit"):
+        ej.TuneLoss(pressure=1.0, pressure_limit=1.2).validate("arc")
+    with pytest.raises(ValueError, match="TuneLoss.pressure must"):
+        ej.TuneLoss(pressure=-1.0).validate("arc")
 
 
 def test_loss_reductions_and_terms(gains):
     rms = jnp.array([1.0, 5.0, 2.0, 9.0, 3.0, 4.0, 8.0, 7.0, 6.0, 10.0]) * 1e-6
     m = ej.CaseMetrics(rms_e=rms, max_e=rms, final_e=rms, max_u=rms, rms_u=jnp.full(10, 0.006),
-                       sat_frac=rms, u_excess=jnp.full(10, 0.003), max_V4_ratio=rms, status=jnp.zeros(10, jnp.int32))
+                       sat_frac=rms, u_excess=jnp.full(10, 0.003), max_V4_ratio=rms,
+                       max_pressure=jnp.linspace(0.5, 0.95, 10), status=jnp.zeros(10, jnp.int32))
     assert float(ej.TuneLoss().reduce(rms)) == pytest.approx(5.5e-6)
     assert float(ej.TuneLoss(reduction="max").reduce(rms)) == pytest.approx(10e-6)
     # CVaR_0.8: the mean of the worst 20 % (2 of 10)
     assert float(ej.TuneLoss(reduction="cvar", alpha=0.8).reduce(rms)) == pytest.approx(9.5e-6)
     m = m._replace(max_u=jnp.linspace(0.01, 0.036, 10))
-    terms = ej.TuneLoss(effort=2.0, saturation=10.0, bound=3.0, peak=5.0).terms(m, ej.replace(gains, k2=25.0),
-                                                                              gains, 0.03)
+    terms = ej.TuneLoss(effort=2.0, saturation=10.0, bound=3.0, peak=5.0, pressure=4.0).terms(
+        m, ej.replace(gains, k2=25.0), gains, 0.03)
+    # only the last two cases (0.9, 0.95 of P_s) reach the 0.9 limit: excess 0 and 0.5 of the headroom
+    assert terms["pressure"] == pytest.approx(4.0 * 0.5 / 10)
     assert terms["peak"] == pytest.approx(5.0 * 0.006 / 0.03)  # the worst case's peak, 6 mA over
     assert terms["error"] == pytest.approx(5.5)                    # micrometres
     assert terms["effort"] == pytest.approx(2.0 * 0.006 / 0.03)
@@ -181,7 +188,7 @@ def test_gains_json_roundtrip(tmp_path, gains):
 
 
 def test_heldout_summary_counts_unstable_cases():
-    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(8)),
+    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(9)),
                        status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
     s = ej.heldout_summary(m)
     assert s["n_unstable"] == 1 and s["n"] == 3
@@ -194,7 +201,7 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     status = jnp.array([0, int(ej.Status.DIVERGED)], jnp.int32)
 
     def error(rms):
-        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(8)), status=status)._replace(rms_e=rms)
+        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(9)), status=status)._replace(rms_e=rms)
         return loss.terms(m, gains, gains, 0.03)["error"]
 
     rms = jnp.array([2e-6, 5.0])
@@ -211,7 +218,7 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
     state = tuning._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     strict, tolerant = (tuning._tune_step(state, tuning._evaluator(stub, None, lambda key, n: jnp.zeros(n),
-                                                                   jax.random.key(0), 2, None, m, flat),
+                                                                   jax.random.key(0), 2, None, m, flat, 0.03),
                                           opt, space, unravel, 6) for m in (0, 1))
     assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
     assert tolerant.log["accepted"] == [True] and tolerant.log["loss"] == [pytest.approx(2.0)]
@@ -221,12 +228,20 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
 
 def test_peak_screen_term_and_options(gains):
     status = jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32)
-    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(8)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
+    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(9)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
     terms = ej.PeakScreen(top_k=3, weight=10.0).terms(m, gains, gains, 0.03)
     # mean excess over the top_k, a diverged run's current excluded
     assert terms["screen_peak"] == pytest.approx(10.0 * (0.006 / 3) / 0.03) and terms["total"] == terms["screen_peak"]
+    # the pressure headroom: 0.95 P_s is half-way from the 0.9 limit to P_s; a diverged run's pressure excluded
+    pressed = m._replace(max_pressure=jnp.array([0.5, 0.95, 1.0]))
+    terms = ej.PeakScreen(top_k=3, weight=10.0).terms(pressed, gains, gains, 0.03)
+    assert terms["screen_peak"] == pytest.approx(10.0 * (0.006 / 0.03 + 0.5) / 3)
+    assert ej.PeakScreen(top_k=3, weight=10.0, pressure_limit=None).terms(pressed, gains, gains, 0.03)[
+        "screen_peak"] == pytest.approx(10.0 * (0.006 / 3) / 0.03)
+    np.testing.assert_allclose(ej.PeakScreen().score(pressed, 0.03), [1.2, 0.02 / 0.03 + 0.5, -np.inf])
     for bad, match in ((dict(cases=0), "cases"), (dict(top_k=5, cases=4), "exceeds"), (dict(t_final=0.0), "t_final"),
-                       (dict(weight=-1.0), "weight")):
+                       (dict(weight=-1.0), "weight"), (dict(pressure_limit=1.0), "pressure_limit"),
+                       (dict(pressure_limit=0.0), "pressure_limit")):
         with pytest.raises(ValueError, match=match):
             ej.PeakScreen(**bad).validate()
     with pytest.raises(ValueError, match="PeakScreen"):
@@ -242,13 +257,14 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
     def evaluate(trial_diverges):
         def screen_run(flat, pool):
             diverged = np.isin(np.arange(4), [3] if float(flat[0]) == 0.0 else trial_diverges)
-            return max_u, jnp.asarray(diverged)
+            status = jnp.where(jnp.asarray(diverged), int(ej.Status.DIVERGED), 0).astype(jnp.int32)
+            return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(9)), status=status)._replace(max_u=max_u)
 
         screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
         main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
         parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
         sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
-        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, None, 0, start)(trial, 0)
+        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, None, 0, start, 0.03)(trial, 0)
 
     value, grad, terms, ok = evaluate([0])
     # the two largest peaks among the stable cases 1-3 are cases 1 and 3
@@ -265,9 +281,11 @@ def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
     res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit))
     pool = ej.tuning_cases(jax.random.fold_in(jax.random.fold_in(key, 0), 1), 4)
     direct = ej.run_batch(pool, "arc", gains=res.initial_gains, scenario=SMOOTH, t_final=0.01, t_settle=0.005)
-    worst = np.sort(np.asarray(direct.metrics.max_u))[::-1][:2]
-    assert np.all(worst > u_limit)
-    expected = 3.0 * np.mean(worst - u_limit) / u_limit
+    m = direct.metrics
+    score = np.asarray(m.max_u) / u_limit + np.maximum(np.asarray(m.max_pressure) - 0.9, 0.0) / 0.1
+    worst = np.argsort(score)[::-1][:2]
+    assert np.all(np.asarray(m.max_u)[worst] > u_limit)
+    expected = 3.0 * np.mean(score[worst] - 1.0)
     assert res.terms["screen_peak"][0] == pytest.approx(expected, rel=1e-9)
     assert res.loss[0] == pytest.approx(sum(res.terms[k][0] for k in res.terms), rel=1e-12)
 
