@@ -164,12 +164,12 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
     The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
-    tuning and worst-case search call it (or its gradient) directly.
+    tuning and worst-case search call it (or its gradient) directly.  ``stages``
+    as in :func:`run_batch` ("auto" decides on this batch's case-steps).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be an ehs_jax.Scenario, got {type(scenario).__name__}")
     n = case_count(cases)
-    del n
     setup = default_benchmark() if setup is None else setup
     law = resolve_controller(controller)
     pid = law == "pid"
@@ -185,11 +185,13 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                              disturbance=c0.disturbance, x0=c0.x0, controller=law,
                              init_trajectory=init_trajectory, save_every=save_every or 1,
                              divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
-                             t_settle=t_settle, u_limit=u_limit, check_dt=check_dt, stages=stages, **opts)
+                             t_settle=t_settle, u_limit=u_limit, check_dt=check_dt,
+                             stages="scan" if stages == "auto" else stages, **opts)
     keep = () if save_every is None else _trajectory_fields(fields)
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
-    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials)
+    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials,
+                             stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
     return st, init, dyn
 
 
@@ -261,8 +263,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
                                   dt=dt, t_settle=t_settle, u_limit=u_limit, save_every=save_every, fields=fields,
                                   init_trajectory=init_trajectory, divergence_threshold=divergence_threshold,
-                                  stages="scan" if stages == "auto" else stages)
-    st = dataclasses.replace(st, stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
+                                  stages=stages)
     devices = list(jax.local_devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())

@@ -8,8 +8,6 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from ._tree import anchored_zeros
-
 __all__ = ["rk4_step", "rk4_stability", "STAGES"]
 
 Array = Any
@@ -51,8 +49,10 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, st
 
     # k and acc start with the batch/tangent structure of y: one pass of
     # scan's vmap/jvp rules (see _tree.anchor); aux is the scan's per-stage
-    # output, so nothing traces f ahead of the scan
-    zeros = anchored_zeros(flat, flat)
+    # output, so nothing traces f ahead of the scan.  Elementwise (no
+    # reduction per step, as _tree.anchor has): exact zeros for a finite y,
+    # and a non-finite y makes f's first stage non-finite either way.
+    zeros = flat * jnp.zeros((), dtype)
     coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype))
     (_, incr), aux = jax.lax.scan(stage, (zeros, zeros), coeffs, unroll=4 if stages == "unrolled" else 1)
     y_next = unravel(flat + dt * incr)

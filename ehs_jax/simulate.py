@@ -436,9 +436,9 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
         segment = jax.checkpoint(segment)
     zero = jnp.zeros((), dtype)
     # anchored: every carry starts with the batch/tangent structure it ends with (see _tree.anchor)
-    carry0 = _tree.anchored_zeros((s0, jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields))), dyn)
-    carry0 = (jax.tree_util.tree_map(jnp.add, s0, carry0[0]),) + carry0[1:]
-    (_, status, acc), kept = jax.lax.scan(segment, carry0, jnp.arange(n_steps // S + 1))
+    s0 = jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, dyn))
+    status0, acc0 = _tree.anchored_zeros((jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields))), dyn)
+    (_, status, acc), kept = jax.lax.scan(segment, (s0, status0, acc0), jnp.arange(n_steps // S + 1))
     metrics = _metrics(acc, status, st.law)
     return metrics, (kept if st.keep else None)
 
