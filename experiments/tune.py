@@ -8,8 +8,14 @@ phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
 0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
 |u| <= 30 mA (penalized in the loss against --u-margin x 30 mA, and checked
 on the held-out cases; the loop is not clipped, so a held-out max |u| <=
-u_max is the gains' own doing).  ARC also tunes the initialization filter's
-pole (--no-tune-filter-pole: not), which sets the start-up transient.
+u_max is the gains' own doing).  ARC's initialization filter (52) has its
+pole at --filter-pole (20 rad/s; the library's default is 40): the filter's
+catch-up from the resting plant onto the reference is the start-up
+transient, and at pole 40 it asks the heavy-load, large-|d_n| corner of
+Omega_theta for more force than A P_s (below).  --tune-filter-pole tunes it
+too (off: the error after 1 s hardly depends on it, and Adam's normalized
+steps then walk it by +-lr per step on the sign of a tiny gradient;
+measured, 40 -> 95 rad/s in five steps).
 
 The held-out max |u| is a maximum over 1024 plants, and the peaks occur in
 the first 0.1 s, so every step also screens --screen-cases fresh cases over
@@ -17,11 +23,11 @@ the first 0.1 s, so every step also screens --screen-cases fresh cases over
 puts the --screen-top-k worst peaks, with gradient, into the loss; a trial
 may not diverge on more screened plants than the starting gains do.  The
 screen also watches the actuator's force headroom, max |P_L| / P_s above
---pressure-limit: at the heavy-load, large-|d_n| corner of Omega_theta the
-filter's catch-up from rest onto the reference can ask for more force than
-A P_s, and there the loop stiffens and diverges at dt (measured: the
-design notes' pole 40 diverges on 8 of 8192 plants with the earlier tuned
-gains, pole 20 on none; README).
+--pressure-limit: where |P_L| nears P_s the valve's flow gain vanishes,
+the law's inversion of it asks for ever more current, and the loop
+stiffens and diverges at dt (measured with the earlier tuned gains: filter
+pole 40 diverges on 8 of 8192 plants, all heavy with d_n < -7.9 m/s^2,
+pole 20 on none; README).
 
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
@@ -84,15 +90,13 @@ def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
     return summary, np.asarray(res.metrics.rms_e)
 
 
-def _tune_one(controller, args, key, out: Path):
+def _tune_one(controller, gains, args, key, out: Path):
     # The default PID diverges on ~8 % of the plants (measured), so a zero-tolerance
     # rule would reject nearly every PID step: PID may keep up to a quarter of a
     # batch diverged (they count as TuneLoss.diverged_rms); ARC tolerates none.
     max_diverged = args.cases // 4 if controller == "pid" else 0
-    # the filter pole barely moves the current peaks (README) but sets how hard the
-    # start-up catch-up pushes the actuator: the screen's pressure term is its
-    # gradient.  --u-margin < 1 trains against a limit below u_max: the screened
-    # pool's maximum is an estimate of the held-out one, not a bound.
+    # --u-margin < 1 trains against a limit below u_max: the screened pool's
+    # maximum is an estimate of the held-out one, not a bound.
     params = ARC_PARAMS + ("filter_pole",) if args.tune_filter_pole else ARC_PARAMS
     space = ej.gain_space(controller, params=None if controller == "pid" else params)
     # the held-out max |u| is a maximum over 1024 plants, reached in the first
@@ -100,7 +104,7 @@ def _tune_one(controller, args, key, out: Path):
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
                             weight=args.peak, pressure_limit=args.pressure_limit or None)
               if args.screen_cases else None)
-    return ej.tune(key, controller, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
+    return ej.tune(key, controller, gains=gains, n_steps=args.steps, batch_size=args.cases, learning_rate=args.lr,
                    lr_decay=args.lr_decay, space=space, u_limit=args.u_margin * U_MAX,
                    t_final=args.t_final, max_diverged=max_diverged,
                    gradient=args.gradient, loss=ej.TuneLoss(reduction=args.reduction, alpha=args.alpha, peak=args.peak),
@@ -161,8 +165,9 @@ def main() -> None:
     ap.add_argument("--screen-top-k", type=int, default=8, help="worst screened peaks in the loss (weight --peak)")
     ap.add_argument("--pressure-limit", type=float, default=0.9,
                     help="screened max |P_L| / P_s above which the loss grows (weight --peak; 0: off)")
-    ap.add_argument("--tune-filter-pole", action=argparse.BooleanOptionalAction, default=True,
-                    help="ARC also tunes the initialization filter pole")
+    ap.add_argument("--filter-pole", type=float, default=20.0,
+                    help="ARC's initialization filter pole [rad/s] (before and after tuning)")
+    ap.add_argument("--tune-filter-pole", action="store_true", help="ARC also tunes the initialization filter pole")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
@@ -176,13 +181,13 @@ def main() -> None:
     # from the training stream, past every step's batch: disjoint from the held-out key
     validation = ej.tuning_cases(jax.random.fold_in(k_train, 10 ** 6), args.validation)
     setup = ej.default_benchmark()
-    initial = {"arc": setup.gains, "pid": setup.pid_gains}
+    initial = {"arc": ej.replace(setup.gains, filter_pole=args.filter_pole), "pid": setup.pid_gains}
     report, runs, rms = {}, {}, {}
     for controller in ("arc", "pid"):
         print(f"\n{controller.upper()}: held-out before")
         before, rms[(controller.upper(), "before")] = _evaluate(heldout, controller, initial[controller], args.t_final,
                                                              label="initial")
-        res = _tune_one(controller, args, k_train, args.out)
+        res = _tune_one(controller, initial[controller], args, k_train, args.out)
         runs[controller.upper()] = res
         print(f"{controller.upper()}: selection on {validation.n} validation cases ({res.n_rejected} rejected steps, "
               f"{res.wall_s:.0f} s)")
