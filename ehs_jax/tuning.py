@@ -42,7 +42,7 @@ from .cases import Cases, sample_cases
 from .devices import case_sharding
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
-from .simulate import CaseMetrics, Status, _with_fields
+from .simulate import CaseMetrics, _with_fields
 
 __all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
