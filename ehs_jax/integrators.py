@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
+from ._tree import anchored_zeros
+
 __all__ = ["rk4_step", "rk4_stability", "STAGES"]
 
 Array = Any
@@ -49,10 +51,11 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, st
 
     # k and acc start with the batch/tangent structure of y: one pass of
     # scan's vmap/jvp rules (see _tree.anchor); aux is the scan's per-stage
-    # output, so nothing traces f ahead of the scan.  Elementwise (no
-    # reduction per step, as _tree.anchor has): exact zeros for a finite y,
-    # and a non-finite y makes f's first stage non-finite either way.
-    zeros = flat * jnp.zeros((), dtype)
+    # output, so nothing traces f ahead of the scan.  (Elementwise zeros,
+    # flat * 0, save the anchor's per-step reduction, 24 of 19,937 flop per
+    # case-step, but measured no faster: unrolled 1.307e6 vs 1.314e6 / 1.319e6
+    # case-steps/s, the stage loop 6.72e5 vs 7.07e5 / 7.14e5, 4096 x 5000.)
+    zeros = anchored_zeros(flat, flat)
     coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype))
     (_, incr), aux = jax.lax.scan(stage, (zeros, zeros), coeffs, unroll=4 if stages == "unrolled" else 1)
     y_next = unravel(flat + dt * incr)
