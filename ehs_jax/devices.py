@@ -78,9 +78,10 @@ def devices_dividing(n: int, devices=None) -> list:
     return devices
 
 
-def case_sharding(n: int, devices=None):
-    """A NamedSharding of a leading case axis of length n over :func:`devices_dividing` (n, devices)."""
+def case_sharding(n: int, devices=None, axis: int = 0):
+    """A NamedSharding of a case axis of length n (array axis ``axis``) over :func:`devices_dividing` (n, devices)."""
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)), PartitionSpec("cases"))
+    return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)),
+                         PartitionSpec(*([None] * axis), "cases"))

@@ -96,7 +96,12 @@ class CaseMetrics(NamedTuple):
     @property
     def diverged(self) -> Array:
         """Bool per case: the run diverged (:attr:`Status.DIVERGED`)."""
-        return (self.status & int(Status.DIVERGED)) != 0
+        return diverged(self.status)
+
+
+def diverged(status: Array) -> Array:
+    """Bool per case of int32 :class:`Status` bits (NumPy or JAX): the run diverged."""
+    return (status & int(Status.DIVERGED)) != 0
 
 
 class Solution(NamedTuple):

@@ -22,17 +22,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases
-from .devices import devices_dividing
+from .devices import case_sharding
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
-from .simulate import Status, resolve_controller
+from .simulate import diverged, resolve_controller
 
 __all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
 
@@ -166,16 +165,13 @@ _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
 
 
 def _stable(status):
-    return (np.asarray(status) & int(Status.DIVERGED)) == 0
+    return ~diverged(np.asarray(status))
 
 
 def _lanes(q: Array, devices) -> Array:
     """q with its start axis (axis 1) sharded over the devices that divide it (one device: as is)."""
-    devices = devices_dividing(q.shape[1], devices)
-    if len(devices) == 1:
-        return q
-    mesh = Mesh(np.array(devices), ("cases",))
-    return jax.device_put(q, NamedSharding(mesh, PartitionSpec(None, "cases")))
+    sharding = case_sharding(q.shape[1], devices, axis=1)
+    return q if sharding.mesh.size == 1 else jax.device_put(q, sharding)
 
 
 def _family(controllers) -> tuple[list, Any]:
