@@ -12,8 +12,10 @@ P = (x, xi, theta_hat, r):
 
 Every partial derivative of alpha2 and alpha3 -- with respect to x2, x3 and
 theta_hat, and the calculable time derivatives alpha2c', alpha3c' of (23),
-(38) -- comes from forward-mode autodiff (:func:`_partials`); nothing is
-derived by hand.  A calculable derivative is a single directional derivative
+(38) -- comes from forward-mode autodiff (:func:`_partials`,
+:func:`_theta_derivative`); nothing is derived by hand.  The theta_hat
+partials enter (28) and (42) only contracted with Gamma tau, so each such
+contraction is one jvp rather than three.  A calculable derivative is a single directional derivative
 along the *calculable flow* (:func:`_calculable_flow`):
 (x2, x2_hat', x3_hat', ., e1, 0, x1d' ... x1d'''').
 
@@ -100,7 +102,6 @@ class _Law(NamedTuple):
 class _Partials(NamedTuple):
     d_x2: Array     # d alpha / d x2
     d_x3: Array     # d alpha / d x3
-    d_theta: Array  # (3,) d alpha / d theta_hat (through the projection)
     dot_c: Array    # calculable time derivative (23)/(38)
 
 
@@ -159,34 +160,46 @@ def _directional(fn, P: _Point, law: _Law, tangent: dict):
 
 
 def _partials(fn, P: _Point, law: _Law):
-    """Value, aux and all partials that the next step needs, by forward mode.
+    """Value, aux and the x2, x3 and calculable-flow partials, by forward mode.
 
-    ``fn(P, law) -> (value, aux)``.  The six directions are e_x2, e_x3,
-    e_theta1..3 and the calculable flow at P.  Two evaluation strategies give
-    the same numbers (to round-off):
+    ``fn(P, law) -> (value, aux)``.  The three directions are e_x2, e_x3 and
+    the calculable flow at P.  Two evaluation strategies give the same
+    numbers (to round-off):
 
     * "sparse": one jvp per direction over only the leaves it moves, so a
       unit direction costs only the operations that depend on its
       coordinate (XLA merges the repeated primal work).  Fewest flops: the
       choice for forward simulation.
-    * "dense": one jvp vmapped over the six stacked directions.  About 14x
-      the flops, but a far smaller program, whose derivatives (grad, jvp of
-      a whole simulation) compile and run much faster.
+    * "dense": one jvp vmapped over the stacked directions.  More flops, but
+      a far smaller program, whose derivatives (grad, jvp of a whole
+      simulation) compile and run much faster.
+
+    The theta_hat partials are not here: the law uses them only in fixed
+    combinations (d alpha/d theta_hat) . v, one jvp each (:func:`_theta_derivative`).
     """
     one = jnp.ones_like(P.xi)
-    units = [{_X2: one}, {_X3: one}] + [{_THETA + i: one} for i in range(3)]
-    flow = _calculable_flow_nonzero(P, law)
+    directions = [{_X2: one}, {_X3: one}, _calculable_flow_nonzero(P, law)]
     if law.partials == "sparse":
-        results = [_directional(fn, P, law, t) for t in units + [flow]]
+        results = [_directional(fn, P, law, t) for t in directions]
         value, _, aux = results[0]
-        d = [r[1] for r in results]
-        return value, _Partials(d[0], d[1], jnp.stack(d[2:5]), d[5]), aux
+        return value, _Partials(*(r[1] for r in results)), aux
     leaves, treedef = jax.tree_util.tree_flatten(P)
-    rows = [[t.get(i, jnp.zeros_like(a)) for i, a in enumerate(leaves)] for t in units + [flow]]
+    rows = [[t.get(i, jnp.zeros_like(a)) for i, a in enumerate(leaves)] for t in directions]
     tangents = jax.tree_util.tree_unflatten(treedef, [jnp.stack(col) for col in zip(*rows)])
     value, d, aux = jax.vmap(lambda t: jax.jvp(lambda q: fn(q, law), (P,), (t,), has_aux=True),
                              out_axes=(None, 0, None))(tangents)
-    return value, _Partials(d[0], d[1], d[2:5], d[5]), aux
+    return value, _Partials(*d), aux
+
+
+def _theta_derivative(fn, P: _Point, law: _Law, v: tuple) -> Array:
+    """(d alpha / d theta_hat) . v (through the projection): one jvp along v (3 scalars).
+
+    The law needs the theta_hat partials of alpha2 and alpha3 only contracted
+    with adaptation directions (Gamma tau in (28), (42)), so one directional
+    derivative replaces three unit ones -- and, nested in step 3's partials of
+    alpha3, removes two of its directions and one of every inner alpha2 pass.
+    """
+    return _directional(fn, P, law, {_THETA + i: v[i] for i in range(3)})[1]
 
 
 def _robust_gain(theory_h: Array, k_s: Array, law: _Law) -> Array:
@@ -225,7 +238,6 @@ def _step1(P: _Point, law: _Law):
 
 class _Step2(NamedTuple):
     s1: _Step1
-    D2: _Partials
     alpha2: Array
     z3: Array
     alpha3a: Array
@@ -251,7 +263,9 @@ def _step2(P: _Point, law: _Law):
     tau2b = -g.w2 * z2
     tau3a = tau2a - g.w3 * z3 * phi3a      # (32)
     tau3b = tau2b + g.w3 * z3 * D2.d_x2
-    alpha3a = (-g.k3 * z3 - alpha3e - D2.d_theta[0] * gam[0] * tau3a - D2.d_theta[1] * gam[1] * tau3b) / thp[2]
+    # d alpha2/d theta_hat . Gamma tau3 (alpha2 does not depend on theta3)
+    adapt2 = _theta_derivative(_step1, P, law, (gam[0] * tau3a, gam[1] * tau3b, jnp.zeros_like(tau3a)))
+    alpha3a = (-g.k3 * z3 - alpha3e - adapt2) / thp[2]
     thM = b.theta_M
     eps = g.eps3 / 4.0
     h3 = (thM[0] ** 2 * phi3a ** 2 + thM[1] ** 2 * D2.d_x2 ** 2 + thM[2] ** 2 * (f3 + alpha3a) ** 2
@@ -261,14 +275,14 @@ def _step2(P: _Point, law: _Law):
     alpha3 = alpha3a + alpha3s
     tau3c = -g.w3 * z3 * (f3 + alpha3)
     tau3 = jnp.stack([tau3a, tau3b, tau3c])
-    return alpha3, _Step2(s1, D2, alpha2, z3, alpha3a, alpha3s, h3, tau3)
+    return alpha3, _Step2(s1, alpha2, z3, alpha3a, alpha3s, h3, tau3)
 
 
 def _step3(P: _Point, law: _Law):
     """Control u = u_a + u_s and adaptation law, eq. (36)-(47)."""
     p, g, b = law.p, law.g, law.b
     alpha3, D3, s2 = _partials(_step2, P, law)
-    D2, z2, z3 = s2.D2, s2.s1.z2, s2.z3
+    z2, z3 = s2.s1.z2, s2.z3
     thp = _theta_pi(P.theta_hat, law)
     gam = _gamma(law)
     x3, x4 = P.x[2], P.x[3]
@@ -284,10 +298,11 @@ def _step3(P: _Point, law: _Law):
     phi4a = -D3.d_x2 * f2
     phi4c = r34 * z3 + (dQL_dx3 - D3.d_x3) * (f3 + QL)
     tau4 = s2.tau3 - g.w4 * z4 * jnp.stack([phi4a, -D3.d_x2, phi4c])
-    u_a = p.tau / (p.K * g3) * (
-        -g.k4 * z4 - alpha4e - jnp.dot(D3.d_theta, gam * tau4)
-        + D2.d_theta[0] * gam[0] * g.w3 * z3 * phi4a
-        - D2.d_theta[1] * gam[1] * g.w3 * z3 * D3.d_x2)
+    adapt3 = _theta_derivative(_step2, P, law, tuple(gam * tau4))  # d alpha3/d theta_hat . Gamma tau4
+    # d alpha2/d theta_hat . Gamma (w3 z3 phi4a, -w3 z3 d alpha3/dx2, .): the z3 terms of (42)
+    adapt2 = _theta_derivative(_step1, P, law, (gam[0] * g.w3 * z3 * phi4a, -gam[1] * g.w3 * z3 * D3.d_x2,
+                                                jnp.zeros_like(z3)))
+    u_a = p.tau / (p.K * g3) * (-g.k4 * z4 - alpha4e - adapt3 + adapt2)
     thM = b.theta_M
     eps = g.eps4 / 4.0
     h4 = (thM[0] ** 2 * phi4a ** 2 + thM[1] ** 2 * D3.d_x2 ** 2 + thM[2] ** 2 * phi4c ** 2

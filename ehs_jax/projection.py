@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 __all__ = ["smooth_projection", "projection_excess"]
@@ -29,15 +30,20 @@ Array = Any
 
 
 def _excess(y: Array) -> Array:
-    """S(y)/2 = integral_0^min(y,1) (1 - s(r)) dr for y >= 0; equals 1/2 for y >= 1."""
-    y = jnp.clip(y, 0.0, 1.0)
+    """S(y)/2 = integral_0^y (1 - s(r)) dr for y in [0, 1] (the caller clamps y)."""
     y4 = y ** 4
     return y - y4 * y * (7.0 - y * (14.0 - y * (10.0 - 2.5 * y)))
 
 
+def _clamp01(y: Array) -> Array:
+    # where, not jnp.clip: clip's derivative rule splits ties with extra selects
+    # and halvings, which every order of the law's nested jvps pays for
+    return jnp.where(y > 1.0, 1.0, jnp.where(y < 0.0, 0.0, y))
+
+
 def projection_excess(y: Array) -> Array:
     """The profile S(y) in [0, 1] used beyond each bound (y >= 0 in units of 2 eps)."""
-    return 2.0 * _excess(y)
+    return 2.0 * _excess(_clamp01(y))
 
 
 def smooth_projection(theta_hat: Array, theta_min: Array, theta_max: Array, eps_theta: Array) -> Array:
@@ -46,10 +52,18 @@ def smooth_projection(theta_hat: Array, theta_min: Array, theta_max: Array, eps_
     All arguments broadcast; units are those of theta.  Identity inside
     [theta_min, theta_max].
     """
+    # Written for the law's nested jvps (up to third order in tuning): every
+    # select on the tangent path is paid at every order, so the side is a
+    # piecewise-constant factor, there is one profile evaluation per component,
+    # and the round-off guard of (b) carries no derivative.
     width = 2.0 * eps_theta
-    above = theta_max + width * _excess((theta_hat - theta_max) / width)
-    below = theta_min - width * _excess((theta_min - theta_hat) / width)
-    inside = jnp.clip(theta_hat, theta_min, theta_max)
-    out = jnp.where(theta_hat > theta_max, above, jnp.where(theta_hat < theta_min, below, inside))
-    # keep Property 1 (b) exact under round-off (the clip is inactive where S < 1)
-    return jnp.clip(out, theta_min - eps_theta, theta_max + eps_theta)
+    above, below = theta_hat > theta_max, theta_hat < theta_min
+    side = jnp.where(above, 1.0, jnp.where(below, -1.0, 0.0))  # +1 above, -1 below, 0 inside
+    bound = jnp.where(above, theta_max, theta_min)
+    y = side * (theta_hat - bound) / width  # distance past the violated bound, >= 0
+    edge = jnp.where(side == 0.0, theta_hat, bound)
+    out = edge + side * (width * _excess(jnp.where(y > 1.0, 1.0, y)))
+    # Property 1 (b) exact under round-off: out is within an ulp of the clamp
+    # wherever it bites, so out + (clamped - out) is exactly the clamped value
+    clamped = jnp.clip(out, theta_min - eps_theta, theta_max + eps_theta)
+    return out + jax.lax.stop_gradient(clamped - out)

@@ -46,20 +46,29 @@ def _unit(P, field, index, scale):
     return t._replace(**{field: tuple(leaves)})
 
 
+def _theta_tangent(P, v):
+    t = jax.tree_util.tree_map(jnp.zeros_like, P)
+    return t._replace(theta_hat=tuple(jnp.asarray(a) for a in v))
+
+
 @pytest.mark.parametrize("step", ["alpha2", "alpha3"])
 def test_autodiff_partials_match_finite_differences(step, rng, model, gains, bounds):
     law = _law(model, gains, bounds)
     fn = arc_mod._step1 if step == "alpha2" else arc_mod._step2
     value = jax.jit(lambda P: fn(P, law)[0])
     partials = jax.jit(lambda P: arc_mod._partials(fn, P, law)[1])
+    theta_derivative = jax.jit(lambda P, v: arc_mod._theta_derivative(fn, P, law, v))
     flow = jax.jit(lambda P: arc_mod._calculable_flow(P, law))
     for _ in range(6):
         P = _random_point(rng, bounds)
         D = partials(P)
         # relative step per coordinate scale; central differences are O(h^2)
         checks = [(D.d_x2, _unit(P, "x", 1, 0.3)), (D.d_x3, _unit(P, "x", 2, 2e6))]
-        checks += [(D.d_theta[i], _unit(P, "theta_hat", i, float(bounds.theta_max[i] - bounds.theta_min[i])))
-                   for i in range(3)]
+        # theta_hat partials: along each unit direction and one random combination (how the law uses them)
+        widths = np.asarray(bounds.theta_max - bounds.theta_min)
+        for v in [w * widths for w in list(np.eye(3)) + [rng.normal(size=3)]]:
+            # per unit of the tangent's largest entry, as the finite difference below
+            checks.append((theta_derivative(P, tuple(jnp.asarray(v))) / np.max(np.abs(v)), _theta_tangent(P, v)))
         for derivative, tangent in checks:
             scale = float(jnp.max(jnp.abs(jnp.stack(tangent.x + tangent.theta_hat))))
             fd = _fd(value, P, tangent, 1e-6) / scale
