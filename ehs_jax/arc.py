@@ -170,9 +170,10 @@ def _partials(fn, P: _Point, law: _Law):
       unit direction costs only the operations that depend on its
       coordinate (XLA merges the repeated primal work).  Fewest flops: the
       choice for forward simulation.
-    * "dense": one jvp vmapped over the stacked directions.  More flops, but
-      a far smaller program, whose derivatives (grad, jvp of a whole
-      simulation) compile and run much faster.
+    * "dense": one jvp vmapped over the stacked directions.  A smaller
+      program with more flops (2.3x for u); an independent evaluation of the
+      same partials, and the choice when a program's size matters more than
+      its run time.
 
     The theta_hat partials are not here: the law uses them only in fixed
     combinations (d alpha/d theta_hat) . v, one jvp each (:func:`_theta_derivative`).

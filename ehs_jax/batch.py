@@ -251,7 +251,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
       stages: RK4 stage layout, "scan", "unrolled" or "auto" (default):
         unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
-        ~1.9x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
+        ~1.7x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
     Returns:
       :class:`BatchResult`.  Unstable cases are flagged in metrics.status, never dropped.
     Raises:

@@ -647,9 +647,11 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         learning_rate to lr_decay * learning_rate over n_steps (1.0:
         constant); or pass ``optimizer``.  The batches are fresh and the max
         or peak terms noisy, so a decay lets the last steps settle.
-      gradient: "forward" (jvp over the parameters; the default, faster at
-        this parameter count: see experiments/benchmark) or "reverse"
-        (checkpointed scan, memory bounded in the horizon).
+      gradient: "forward" (jvp over the parameters; the default, faster
+        for small batches) or "reverse" (checkpointed scan, memory bounded
+        in the horizon; faster for large batches).  Measured for the 14 ARC
+        gains over 2000 steps: 16 cases 1.7 s forward vs 2.6 s reverse, 256
+        cases 21 s vs 8.2 s (experiments/benchmark.py).
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
       max_diverged: a trial whose batch has more DIVERGED cases than this is
@@ -683,11 +685,11 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     dt = setup.dt if dt is None else dt
 
     def prepare(n, horizon, settle):
-        # reverse mode: the dense partials compile 4x faster and run faster transposed (measured)
+        # sparse partials in both modes: since the theta_hat contractions, reverse mode through
+        # them is also faster than through the dense ones (20.7x vs 28.3x the primal, 256 cases)
         return prepare_batch(sampler(jax.random.fold_in(key, 0), n), controller, gains=base, setup=setup,
                              scenario=scenario, t_final=horizon, dt=dt, t_settle=settle, u_limit=u_limit,
-                             checkpoint=gradient == "reverse", check_dt=False,
-                             partials="dense" if gradient == "reverse" else "sparse")
+                             checkpoint=gradient == "reverse", check_dt=False)
 
     st, init, dyn = prepare(batch_size, t_final, t_settle)
     space.check(base)

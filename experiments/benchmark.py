@@ -4,9 +4,12 @@
 
 Measures, in one process and float64, on every local device (the CPU cores
 as XLA host devices):
-  * the machine's peak: a large float64 matmul (NumPy and JAX), in GFLOP/s;
-  * the flops of one closed-loop evaluation (XLA cost_analysis of the
-    right-hand side: plant + ARC law + filter) and of one RK4 case-step;
+  * the machine's peak: a large float64 matmul (NumPy and JAX), in GFLOP/s,
+    and the elementwise ceiling: a fused float64 multiply-add chain sharded
+    over the devices like the batch;
+  * the flops per case of one closed-loop evaluation (XLA cost_analysis of
+    the batched right-hand side: plant + ARC law + filter) and of one RK4
+    case-step;
   * forward simulation: ARC (reduced valve, continuous control) through
     ``ej.run_batch``, in case-steps/s, its compile time, and the fraction of
     the peak flop rate it reaches, with the RK4 stages as a loop ("scan") and
@@ -62,7 +65,7 @@ SIZES = {
     "cases_scaling": (((256, 1024, 4096), 0.05), ((64, 256), 0.01)),
     "steps_scaling": ((1024, (0.025, 0.05, 0.1)), (64, (0.01, 0.02))),
     "memory_steps": ((1000, 10_000, 50_000), (100, 1000)),
-    "gradients": ((16, 0.04), (4, 0.01)),
+    "gradients": (((16, 256), 0.04), ((4,), 0.01)),
     "gradient_memory": ((1024, 50_000), None),
     "diffrax": ((1024, 0.05), (64, 0.01)),
     "scipy": ((3, 0.05), (1, 0.005)),
@@ -95,29 +98,72 @@ def peak(repeats: int, n: int) -> dict:
     return {"n": n, "numpy_gflops": 2 * n ** 3 / numpy_s / 1e9, "jax_gflops": 2 * n ** 3 / jax_s / 1e9}
 
 
+def elementwise_peak(repeats: int, n: int, steps: int = 2000, depth: int = 8, chains: int = 8) -> dict:
+    """GFLOP/s of the closed loop's kind of arithmetic at its best: ``chains``
+    independent float64 multiply-add chains of ``depth`` links (independent,
+    so that the chain's latency does not hide the throughput), one fused
+    loop per step, over n cases sharded like ``run_batch`` (a scan of
+    ``steps`` steps).
+
+    The matmul peak needs FMA and register blocking that elementwise code
+    cannot use; this is the ceiling of vectorized elementwise float64 code
+    with no memory traffic between fusions.
+    """
+    coeffs = np.linspace(0.5, 0.9, depth * chains).reshape(depth, chains)
+    gains = np.ones(chains)
+    for row in coeffs:  # each chain maps y to gains * y exactly: rescale so that y stays where it starts
+        gains = gains * row + 1.0
+
+    def body(y, _):
+        zs = [y] * chains
+        for row in coeffs:
+            zs = [z * c + y for z, c in zip(zs, row)]
+        out = zs[0] * (1.0 / (chains * gains[0]))
+        for z, g in zip(zs[1:], gains[1:]):
+            out = out + z * (1.0 / (chains * g))
+        return out, None
+
+    run = jax.jit(lambda y: jax.lax.scan(body, y, None, length=steps)[0])
+    y0 = _sharded(jnp.asarray(np.random.default_rng(0).uniform(1.0, 2.0, n)), n)
+    t = _timed(lambda: run(y0), repeats)
+    flops = n * steps * (2 * depth * chains + 2 * chains - 1)
+    return {"n": n, "steps": steps, "depth": depth, "chains": chains, "median_s": t["median_s"],
+            "gflops": flops / t["median_s"] / 1e9}
+
+
 def _cost(fn, *args) -> dict:
     c = jax.jit(fn).lower(*args).compile().cost_analysis()
     c = c[0] if isinstance(c, list) else c
     return {"flops": float(c.get("flops", np.nan)), "transcendentals": float(c.get("transcendentals", np.nan))}
 
 
-def flop_count() -> dict:
-    """Flops of one right-hand side and of one RK4 step of case 0 (XLA's cost_analysis).
+def flop_count(n: int = 64) -> dict:
+    """Flops per case of one right-hand side and of one RK4 step (XLA's cost_analysis).
 
-    cost_analysis counts a loop body once, and RK4's four stages are a scan
-    over one traced stage, so a case-step costs 4 x rhs + the step's own rest.
+    Counted on a vmapped batch of n cases and divided by n, so that the
+    arithmetic on shared numbers (gains, bounds, the model: scalars under
+    vmap) is not charged to every case.  cost_analysis counts a loop body
+    once, and RK4's four stages are a scan over one traced stage, so a
+    case-step costs 4 x rhs + the step's own rest.
     """
-    cases = ej.sample_cases(jax.random.key(0), 1)
+    cases = ej.sample_cases(jax.random.key(0), n)
     st, init, dyn = batch.prepare_batch(cases, "arc", t_final=0.01)
-    loop, s0 = _bind(st, batch._case_dyn(st, dyn, cases.case(0)), init)
-    rhs = _cost(lambda s: loop.rhs(0.01, s)[0], s0)
-    step = _cost(lambda s: loop.step(s, 3)[0], s0)
+
+    def per_case(fn):
+        def one(case):
+            loop, s0 = _bind(st, batch._case_dyn(st, dyn, case), init)
+            return fn(loop, s0)
+        c = _cost(jax.vmap(one), cases)
+        return {k: v / n for k, v in c.items()}
+
+    rhs = per_case(lambda loop, s: loop.rhs(0.01, s)[0])
+    step = per_case(lambda loop, s: loop.step(s, 3)[0])
     per_step = 4 * rhs["flops"] + (step["flops"] - rhs["flops"])
-    return {"rhs": rhs, "step_body": step, "flops_per_case_step": per_step}
+    return {"cases": n, "rhs": rhs, "step_body": step, "flops_per_case_step": per_step}
 
 
 def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float,
-            stages: str) -> dict:
+            elementwise_gflops: float, stages: str) -> dict:
     cases = ej.sample_cases(jax.random.key(0), n_cases)
     steps = round(t_final / 2e-5)
     run = lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases, stages=stages).metrics  # noqa: E731
@@ -128,7 +174,8 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
     jax.block_until_ready(run())
     t["compile_cached_s"] = max(time.perf_counter() - start - t["median_s"], 0.0)
     return {"cases": n_cases, "steps": steps, "stages": stages, **t, "case_steps_per_s": rate,
-            "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops}
+            "gflops": rate * flops_per_step / 1e9, "fraction_of_peak": rate * flops_per_step / 1e9 / peak_gflops,
+            "fraction_of_elementwise_peak": rate * flops_per_step / 1e9 / elementwise_gflops}
 
 
 def scaling(sizes, repeats: int) -> list:
@@ -167,8 +214,7 @@ def _gradient_fns(cases, t_final: float):
     fns = {}
     for mode in ("primal", "forward", "reverse"):
         st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=ej.TUNING, t_final=t_final,
-                                         u_limit=0.03, check_dt=False, checkpoint=mode == "reverse",
-                                         partials="dense" if mode == "reverse" else "sparse")
+                                         u_limit=0.03, check_dt=False, checkpoint=mode == "reverse")
         if mode == "primal":
             fns[mode] = jax.jit(lambda x, c, st=st, init=init, dyn=dyn:
                                 tuning._loss_fn(st, init, space, loss, dyn, setup.gains, x, c)[0])
@@ -284,15 +330,18 @@ def main() -> None:
     report["peak"] = pk = peak(args.repeats, 512 if q else 2048)
     peak_gflops = max(pk["numpy_gflops"], pk["jax_gflops"])
     print(f"peak float64 matmul: NumPy {pk['numpy_gflops']:.1f}, JAX {pk['jax_gflops']:.1f} GFLOP/s")
+    pk["elementwise"] = ew = elementwise_peak(args.repeats, 4096, 200 if q else 2000)
+    print(f"elementwise float64 multiply-add chains ({ew['n']} cases, sharded): {ew['gflops']:.1f} GFLOP/s")
     report["flops"] = fl = flop_count()
     print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}")
     report["forward_by_stages"] = {}
     for stages in ej.STAGES:
         report["forward_by_stages"][stages] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"],
-                                                          peak_gflops, stages)
+                                                          peak_gflops, ew["gflops"], stages)
         print(f"forward ARC {f['cases']} cases x {f['steps']} steps, {stages} RK4 stages: "
               f"{f['case_steps_per_s']:.3g} case-steps/s, {f['gflops']:.1f} GFLOP/s = "
-              f"{100 * f['fraction_of_peak']:.1f} % of peak (compile {f['compile_s']:.1f} s, "
+              f"{100 * f['fraction_of_peak']:.1f} % of the matmul peak, "
+              f"{100 * f['fraction_of_elementwise_peak']:.0f} % of the elementwise one (compile {f['compile_s']:.1f} s, "
               f"{f['compile_cached_s']:.1f} s from the disk cache)")
     # the headline: the faster layout (what run_batch's "auto" picks for long runs)
     report["forward"] = max(report["forward_by_stages"].values(), key=lambda r: r["case_steps_per_s"])
@@ -305,11 +354,13 @@ def main() -> None:
         print(f"  {row['cases']:5d} cases x {row['steps']:6d} steps: {row['median_s']:.3f} s")
     for row in report["scaling"]["memory_vs_steps"]:
         print(f"  memory {row['cases']} cases x {row['steps']} steps: temp {row.get('temp_size_in_bytes', 0) / 2**20:.1f} MiB")
-    report["gradients"] = g = gradients(*size["gradients"], args.repeats)
-    for mode in ("primal", "forward", "reverse"):
-        extra = f", {g[mode]['cost_vs_primal']:.1f}x primal" if mode != "primal" else ""
-        print(f"tuning loss {mode:8s} ({g['parameters']} parameters): {g[mode]['case_steps_per_s']:.3g} case-steps/s"
-              f"{extra} (compile {g[mode]['compile_s']:.1f} s)")
+    grad_sizes, grad_horizon = size["gradients"]
+    report["gradients"] = [gradients(n, grad_horizon, args.repeats) for n in grad_sizes]
+    for g in report["gradients"]:
+        for mode in ("primal", "forward", "reverse"):
+            extra = f", {g[mode]['cost_vs_primal']:.1f}x primal" if mode != "primal" else ""
+            print(f"tuning loss {mode:8s} {g['cases']} cases ({g['parameters']} parameters): "
+                  f"{g[mode]['case_steps_per_s']:.3g} case-steps/s{extra} (compile {g[mode]['compile_s']:.1f} s)")
     if size["gradient_memory"]:
         report["gradient_memory"] = gm = gradient_memory(*size["gradient_memory"])
         for mode in ("forward", "reverse"):

@@ -165,6 +165,17 @@ def test_lemma3a_inequality_with_theory_robust_terms(config, lyapunov_check, rng
     assert probed_small >= 20
 
 
+def test_dense_and_sparse_partials_give_the_same_law(rng, model, gains, bounds):
+    # two evaluation strategies of the same forward-mode partials (arc._partials)
+    law = jax.jit(lambda P, partials: ej.arc_control(P.x, P.xi, P.theta_hat, P.r, model, gains, bounds,
+                                                     partials=partials)[:2], static_argnums=1)
+    for _ in range(5):
+        P = _random_point(rng, bounds)
+        (u_s, thd_s), (u_d, thd_d) = law(P, "sparse"), law(P, "dense")
+        np.testing.assert_allclose(u_d, u_s, rtol=1e-11)
+        np.testing.assert_allclose(thd_d, thd_s, rtol=1e-11)
+
+
 def test_arc_control_public_signature(model, gains, bounds):
     x = jnp.array([0.01, 0.1, 1e6, 1e-5])
     th = ej.theta_from_plant(model)

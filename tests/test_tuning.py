@@ -102,8 +102,7 @@ def objective():
     for mode in ("forward", "reverse"):
         st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=SMOOTH, t_final=SHORT["t_final"],
                                          t_settle=SHORT["t_settle"], u_limit=0.01, check_dt=False,
-                                         checkpoint=mode == "reverse",
-                                         partials="dense" if mode == "reverse" else "sparse")
+                                         checkpoint=mode == "reverse")
         out[mode] = (st, init, dyn)
     # distinct k2, k3, k4: lambda_V = 2 min(k) has a kink where they tie (the defaults), and a
     # central difference across a kink is no derivative
@@ -120,7 +119,7 @@ def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
                                                               o["base"], o["flat"], o["cases"])
         assert int(n_diverged) == 0 and np.all(np.isfinite(grad))
         grads[mode] = (float(value), np.asarray(grad))
-    # checkpointed reverse mode (dense partials) and forward mode (sparse partials) are one derivative
+    # checkpointed reverse mode and forward mode are one derivative
     assert grads["forward"][0] == pytest.approx(grads["reverse"][0], rel=1e-12)
     np.testing.assert_allclose(grads["forward"][1], grads["reverse"][1], rtol=1e-8,
                                atol=1e-10 * np.max(np.abs(grads["reverse"][1])))
