@@ -5,8 +5,8 @@
 Measures, in one process and float64, on every local device (the CPU cores
 as XLA host devices):
   * the machine's peak: a large float64 matmul (NumPy and JAX), in GFLOP/s,
-    and the elementwise ceiling: a fused float64 multiply-add chain sharded
-    over the devices like the batch;
+    and the elementwise ceiling: eight independent float64 multiply-add
+    chains in one fused loop, sharded over the devices like the batch;
   * the flops per case of one closed-loop evaluation (XLA cost_analysis of
     the batched right-hand side: plant + ARC law + filter) and of one RK4
     case-step;
@@ -18,8 +18,8 @@ as XLA host devices):
     program's temporary memory against steps (metrics only: constant);
   * the gradient of the tuning loss with respect to all tuning parameters, by
     forward mode (one jvp per parameter, batched) and by checkpointed reverse
-    mode, against the primal loss, in case-steps/s; and the compiled memory
-    of both at 1024 cases x 50,000 steps;
+    mode, against the primal loss, in case-steps/s at 16 and 256 cases; and
+    the compiled memory of both at 1024 cases x 50,000 steps;
   * peers on the same cases, step and horizon (experiments/peers.py): diffrax
     (``diffeqsolve``, classical RK4, fixed step, vmap over cases, sharded the
     same way) and SciPy ``solve_ivp`` (LSODA, RK45) per case on the same
