@@ -649,9 +649,10 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         or peak terms noisy, so a decay lets the last steps settle.
       gradient: "forward" (jvp over the parameters; the default, faster
         for small batches) or "reverse" (checkpointed scan, memory bounded
-        in the horizon; faster for large batches).  Measured for the 14 ARC
-        gains over 2000 steps: 16 cases 1.7 s forward vs 2.6 s reverse, 256
-        cases 21 s vs 8.2 s (experiments/benchmark.py).
+        in the horizon; faster for large batches, but its compile takes
+        ~38 s against ~14 s).  Measured for the 14 ARC gains over 2000
+        steps: 16 cases 1.7 s forward vs 2.6 s reverse, 64 cases 4.5 vs
+        3.7 s, 256 cases 21 vs 8.2 s (experiments/benchmark.py).
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
       max_diverged: a trial whose batch has more DIVERGED cases than this is
