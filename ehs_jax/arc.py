@@ -15,8 +15,9 @@ theta_hat, and the calculable time derivatives alpha2c', alpha3c' of (23),
 (38) -- comes from forward-mode autodiff (:func:`_partials`,
 :func:`_theta_derivative`); nothing is derived by hand.  The theta_hat
 partials enter (28) and (42) only contracted with Gamma tau, so each such
-contraction is one jvp rather than three.  A calculable derivative is a single directional derivative
-along the *calculable flow* (:func:`_calculable_flow`):
+contraction is one jvp rather than three.  A calculable derivative is a
+single directional derivative along the *calculable flow*
+(:func:`_calculable_flow`):
 (x2, x2_hat', x3_hat', ., e1, 0, x1d' ... x1d'''').
 
 The comparison controllers are configurations of this one law

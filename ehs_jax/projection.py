@@ -30,20 +30,17 @@ Array = Any
 
 
 def _excess(y: Array) -> Array:
-    """S(y)/2 = integral_0^y (1 - s(r)) dr for y in [0, 1] (the caller clamps y)."""
+    """S(y)/2 = integral_0^min(y,1) (1 - s(r)) dr for y >= 0; equals 1/2 for y >= 1."""
+    # where, not jnp.clip: clip's derivative rule splits ties with extra selects
+    # and halvings, which every order of the law's nested jvps pays for
+    y = jnp.where(y > 1.0, 1.0, y)
     y4 = y ** 4
     return y - y4 * y * (7.0 - y * (14.0 - y * (10.0 - 2.5 * y)))
 
 
-def _clamp01(y: Array) -> Array:
-    # where, not jnp.clip: clip's derivative rule splits ties with extra selects
-    # and halvings, which every order of the law's nested jvps pays for
-    return jnp.where(y > 1.0, 1.0, jnp.where(y < 0.0, 0.0, y))
-
-
 def projection_excess(y: Array) -> Array:
-    """The profile S(y) in [0, 1] used beyond each bound (y >= 0 in units of 2 eps)."""
-    return 2.0 * _excess(_clamp01(y))
+    """The profile S(y) in [0, 1] used beyond each bound (y >= 0 in units of 2 eps; 0 below)."""
+    return 2.0 * _excess(jnp.where(y < 0.0, 0.0, y))
 
 
 def smooth_projection(theta_hat: Array, theta_min: Array, theta_max: Array, eps_theta: Array) -> Array:
@@ -62,7 +59,7 @@ def smooth_projection(theta_hat: Array, theta_min: Array, theta_max: Array, eps_
     bound = jnp.where(above, theta_max, theta_min)
     y = side * (theta_hat - bound) / width  # distance past the violated bound, >= 0
     edge = jnp.where(side == 0.0, theta_hat, bound)
-    out = edge + side * (width * _excess(jnp.where(y > 1.0, 1.0, y)))
+    out = edge + side * (width * _excess(y))
     # Property 1 (b) exact under round-off: out is within an ulp of the clamp
     # wherever it bites, so out + (clamped - out) is exactly the clamped value
     clamped = jnp.clip(out, theta_min - eps_theta, theta_max + eps_theta)
