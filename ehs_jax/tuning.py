@@ -23,7 +23,6 @@ that ran.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import time
 from pathlib import Path
@@ -44,7 +43,7 @@ from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, _with_fields
 
-__all__ = ["GainSpace", "gain_space", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
+__all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "LossProgram", "loss_program", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
            "ARC_TUNABLE", "PID_TUNABLE"]
 
@@ -277,7 +276,8 @@ class PeakScreen(NamedTuple):
     weight: float = 100.0
     pressure_limit: float | None = 0.9
 
-    def validate(self) -> None:
+    def validate(self, kind: str = "arc") -> None:
+        """Raise ValueError for a bad option (kind, the controller's: any; the screen's terms fit both)."""
         for name in ("cases", "top_k"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -515,8 +515,11 @@ def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
 
 
 def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases):
-    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode."""
+    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode; no gradient (None) for "primal"."""
     fn = lambda f: _loss_fn(st, init, space, loss, dyn, base, f, cases)  # noqa: E731
+    if gradient == "primal":
+        value, aux = fn(flat)
+        return value, None, aux
     if gradient == "reverse":
         (value, aux), grad = jax.value_and_grad(fn, has_aux=True)(flat)
         return value, grad, aux
@@ -535,6 +538,77 @@ def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases) -> C
 
 
 _screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
+
+GRADIENT_MODES = ("primal", "forward", "reverse")
+
+
+class LossProgram(NamedTuple):
+    """The batch loss of one tuning configuration, or its gradient, as :func:`tune` evaluates it.
+
+    ``program(flat, cases) -> (loss, d loss / d flat, (terms, n_diverged))``
+    with flat (n_params,) the raveled :class:`GainSpace` parameters
+    (``flat0`` at the base gains), cases a batch of the size it was built
+    for, loss the scalar of ``loss.terms(...)["total"]``, terms that dict,
+    n_diverged the number of DIVERGED cases; the gradient is None in mode
+    "primal".  ``program.metrics(flat, cases)`` gives every case's
+    :class:`CaseMetrics` at flat, ``program.lower(flat, cases)`` the
+    lowered program (e.g. for ``.compile().memory_analysis()``).  One
+    compilation per configuration (loop, space, loss, mode) and batch shape.
+    """
+
+    args: tuple  # (static loop, init flag, space, loss, mode, traced loop inputs, base gains)
+    flat0: Array
+    unravel: Callable
+
+    @property
+    def mode(self) -> str:
+        return self.args[4]
+
+    def __call__(self, flat, cases):
+        return _value_and_grad(*self.args, flat, cases)
+
+    def lower(self, flat, cases):
+        return _value_and_grad.lower(*self.args, flat, cases)
+
+    def metrics(self, flat, cases) -> CaseMetrics:
+        st, init, space, _, _, dyn, base = self.args
+        return _screen(st, init, space, dyn, base, flat, cases)
+
+
+def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,
+                 setup: Benchmark | None = None, scenario: Scenario = TUNING, space: GainSpace | None = None,
+                 loss: TuneLoss = TuneLoss(), t_final: float | None = None, dt: float | None = None,
+                 t_settle: float | None = None, u_limit: float = 0.03, stages: str = "scan") -> LossProgram:
+    """The tuning loss over batches shaped like ``cases``, or its gradient: what each :func:`tune` step runs.
+
+    Args:
+      cases: a batch (only its size and structure are used; call the
+        program on any batch like it).
+      controller, gains, setup, scenario, space, loss, t_final, dt,
+        t_settle, u_limit: as in :func:`tune` (gains: the base gains, the
+        fields outside the space; default the setup's).
+      mode: "primal" (the loss only), "forward" (one jvp per parameter) or
+        "reverse" (checkpointed reverse mode, memory bounded in the horizon).
+      stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
+    Raises:
+      ValueError: for a bad mode, a space of the other controller kind or a bad loss.
+    """
+    if mode not in GRADIENT_MODES:
+        raise ValueError(f"mode must be one of {GRADIENT_MODES}, got {mode!r}")
+    setup = default_benchmark() if setup is None else setup
+    space = gain_space(controller) if space is None else space
+    if (space.kind == "pid") != (controller == "pid"):
+        raise ValueError(f"space is for {space.kind!r} gains but controller is {controller!r}")
+    loss.validate(space.kind)
+    base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
+    space.check(base)
+    # sparse partials in both modes: since the theta_hat contractions, reverse mode through
+    # them is also faster than through the dense ones (20.7x vs 28.3x the primal, 256 cases)
+    st, init, dyn = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
+                                  dt=dt, t_settle=t_settle, u_limit=u_limit, checkpoint=mode == "reverse",
+                                  check_dt=False, stages=stages)
+    flat0, unravel = ravel_pytree(space.encode(base))
+    return LossProgram((st, init, space, loss, mode, dyn, base), flat0, unravel)
 
 
 def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start,
@@ -674,33 +748,25 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         raise ValueError(f"max_diverged must be an int >= 0, got {max_diverged!r}")
     setup = default_benchmark() if setup is None else setup
     space = gain_space(controller) if space is None else space
-    if (space.kind == "pid") != (controller == "pid"):
-        raise ValueError(f"space is for {space.kind!r} gains but controller is {controller!r}")
-    loss.validate(space.kind)
     if screen is not None:
         if not isinstance(screen, PeakScreen):
             raise ValueError(f"screen must be a PeakScreen or None, got {screen!r}")
-        screen.validate()
+        screen.validate()  # before its sizes are used
     base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
     t_final = setup.t_final if t_final is None else t_final
     dt = setup.dt if dt is None else dt
 
-    def prepare(n, horizon, settle):
-        # sparse partials in both modes: since the theta_hat contractions, reverse mode through
-        # them is also faster than through the dense ones (20.7x vs 28.3x the primal, 256 cases)
-        return prepare_batch(sampler(jax.random.fold_in(key, 0), n), controller, gains=base, setup=setup,
-                             scenario=scenario, t_final=horizon, dt=dt, t_settle=settle, u_limit=u_limit,
-                             checkpoint=gradient == "reverse", check_dt=False)
+    def prepare(n, objective, horizon, settle):
+        return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, gradient, gains=base, setup=setup,
+                            scenario=scenario, space=space, loss=objective, t_final=horizon, dt=dt, t_settle=settle,
+                            u_limit=u_limit)
 
-    st, init, dyn = prepare(batch_size, t_final, t_settle)
-    space.check(base)
-    flat0, unravel = ravel_pytree(space.encode(base))
-    value_and_grad = functools.partial(_value_and_grad, st, init, space, loss, gradient, dyn, base)
+    value_and_grad = prepare(batch_size, loss, t_final, t_settle)
+    flat0, unravel = value_and_grad.flat0, value_and_grad.unravel
     screen_parts = None
     if screen is not None:
-        st_s, init_s, dyn_s = prepare(screen.top_k, screen.t_final, None)
-        screen_parts = (screen, functools.partial(_screen, st_s, init_s, space, dyn_s, base),
-                        functools.partial(_value_and_grad, st_s, init_s, space, screen, gradient, dyn_s, base))
+        screened = prepare(screen.top_k, screen, screen.t_final, None)
+        screen_parts = (screen, screened.metrics, screened)
     if not 0 < lr_decay <= 1:
         raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)

@@ -50,9 +50,8 @@ CACHE_DIR = ej.use_compilation_cache(tempfile.mkdtemp(prefix="ehs_jax_bench_cach
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from ehs_jax import batch, tuning  # noqa: E402
+from ehs_jax import batch  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
 from ehs_jax.simulate import _bind  # noqa: E402
 
@@ -207,31 +206,19 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     return out
 
 
-def _gradient_fns(cases, t_final: float):
-    setup = ej.default_benchmark()
-    space, loss = ej.gain_space("arc"), ej.TuneLoss()
-    flat, _ = ravel_pytree(space.encode(setup.gains))
-    fns = {}
-    for mode in ("primal", "forward", "reverse"):
-        st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=ej.TUNING, t_final=t_final,
-                                         u_limit=0.03, check_dt=False, checkpoint=mode == "reverse")
-        if mode == "primal":
-            fns[mode] = jax.jit(lambda x, c, st=st, init=init, dyn=dyn:
-                                tuning._loss_fn(st, init, space, loss, dyn, setup.gains, x, c)[0])
-        else:
-            fns[mode] = (lambda x, c, st=st, init=init, dyn=dyn, mode=mode:  # noqa: E731
-                         tuning._value_and_grad(st, init, space, loss, mode, dyn, setup.gains, x, c))
-        fns[mode + "_args"] = (st, init, dyn)
-    return flat, fns, space, loss, setup
+def _gradient_programs(cases, t_final: float) -> dict:
+    """{mode: ej.LossProgram} of the tuning loss as ej.tune runs it, primal, forward and reverse."""
+    return {mode: ej.loss_program(cases, "arc", mode, t_final=t_final) for mode in ej.GRADIENT_MODES}
 
 
 def gradients(n_cases: int, t_final: float, repeats: int) -> dict:
     cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
-    flat, fns, *_ = _gradient_fns(cases, t_final)
+    programs = _gradient_programs(cases, t_final)
+    flat = programs["primal"].flat0
     steps = round(t_final / 2e-5)
     out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
-    for mode in ("primal", "forward", "reverse"):
-        t = _timed(lambda: fns[mode](flat, cases), repeats)
+    for mode, program in programs.items():
+        t = _timed(lambda: program(flat, cases), repeats)
         out[mode] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
     for mode in ("forward", "reverse"):
         out[mode]["cost_vs_primal"] = out[mode]["median_s"] / out["primal"]["median_s"]
@@ -241,12 +228,10 @@ def gradients(n_cases: int, t_final: float, repeats: int) -> dict:
 def gradient_memory(n_cases: int, steps: int) -> dict:
     """Compiled memory of forward- and reverse-mode tuning gradients at n_cases x steps (compiled, not run)."""
     cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
-    flat, fns, space, loss, setup = _gradient_fns(cases, steps * 2e-5)
     out = {"cases": n_cases, "steps": steps}
     for mode in ("forward", "reverse"):
-        st, init, dyn = fns[mode + "_args"]
-        compiled = tuning._value_and_grad.lower(st, init, space, loss, mode, dyn, setup.gains, flat, cases).compile()
-        out[mode] = _memory(compiled)
+        program = ej.loss_program(cases, "arc", mode, t_final=steps * 2e-5)
+        out[mode] = _memory(program.lower(program.flat0, cases).compile())
     return out
 
 

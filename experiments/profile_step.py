@@ -41,10 +41,9 @@ ej.use_host_devices()
 ej.enable_x64()
 
 import jax  # noqa: E402
-from jax.flatten_util import ravel_pytree  # noqa: E402
 from jax.profiler import ProfileData  # noqa: E402
 
-from ehs_jax import batch, tuning  # noqa: E402
+from ehs_jax import batch  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
 
 _PACKAGE = str(Path(ej.__file__).resolve().parent)
@@ -131,14 +130,10 @@ def _program(name: str, n_cases: int, steps: int, stages: str):
         cases = jax.device_put(ej.sample_cases(jax.random.key(0), n_cases), ej.case_sharding(n_cases))
         st, init, dyn = batch.prepare_batch(cases, "arc", t_final=t_final, stages=stages)
         return batch._batch_jit.lower(st, init, dyn, cases).compile(), (dyn, cases)
-    mode = name.split("-")[1]
-    setup, space, loss = ej.default_benchmark(), ej.gain_space("arc"), ej.TuneLoss()
-    flat, _ = ravel_pytree(space.encode(setup.gains))
     cases = jax.device_put(ej.tuning_cases(jax.random.key(1), n_cases), ej.case_sharding(n_cases))
-    st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=ej.TUNING, t_final=t_final, u_limit=0.03,
-                                     check_dt=False, checkpoint=mode == "reverse", stages=stages)
-    args = (st, init, space, loss, mode, dyn, setup.gains, flat, cases)
-    return tuning._value_and_grad.lower(*args).compile(), args[5:]
+    program = ej.loss_program(cases, "arc", name.split("-")[1], t_final=t_final, stages=stages)
+    # the compiled program takes the traced arguments only: the loop inputs, the base gains, flat, cases
+    return program.lower(program.flat0, cases).compile(), program.args[5:] + (program.flat0, cases)
 
 
 def profile(n_cases: int, steps: int, stages: str | None = None, program: str = "forward") -> dict:

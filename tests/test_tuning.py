@@ -93,46 +93,53 @@ def test_loss_reductions_and_terms(gains):
 
 @pytest.fixture(scope="module")
 def objective():
-    """Compiled forward- and reverse-mode gradients of the smooth-friction tuning loss on 2 cases."""
-    setup = ej.default_benchmark()
+    """Compiled primal, forward- and reverse-mode programs of the smooth-friction tuning loss on 2 cases."""
     cases = ej.tuning_cases(jax.random.key(3), 2)
-    space = ej.gain_space("arc")
-    loss = LOSS
-    out = {}
-    for mode in ("forward", "reverse"):
-        st, init, dyn = ej.prepare_batch(cases, "arc", setup=setup, scenario=SMOOTH, t_final=SHORT["t_final"],
-                                         t_settle=SHORT["t_settle"], u_limit=0.01, check_dt=False,
-                                         checkpoint=mode == "reverse")
-        out[mode] = (st, init, dyn)
     # distinct k2, k3, k4: lambda_V = 2 min(k) has a kink where they tie (the defaults), and a
     # central difference across a kink is no derivative
-    base = ej.replace(setup.gains, k3=60.0, k4=70.0)
-    flat, _ = ravel_pytree(space.encode(base))
-    return dict(base=base, cases=cases, space=space, loss=loss, flat=flat, prepared=out)
+    base = ej.replace(ej.default_benchmark().gains, k3=60.0, k4=70.0)
+    programs = {mode: ej.loss_program(cases, "arc", mode, gains=base, scenario=SMOOTH, loss=LOSS, u_limit=0.01,
+                                      t_final=SHORT["t_final"], t_settle=SHORT["t_settle"]) for mode in ej.GRADIENT_MODES}
+    return dict(cases=cases, programs=programs, flat=programs["primal"].flat0)
 
 
 def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
     o = objective
     grads = {}
-    for mode, (st, init, dyn) in o["prepared"].items():
-        value, grad, (terms, n_diverged) = tuning._value_and_grad(st, init, o["space"], o["loss"], mode, dyn,
-                                                              o["base"], o["flat"], o["cases"])
+    for mode in ("forward", "reverse"):
+        value, grad, (terms, n_diverged) = o["programs"][mode](o["flat"], o["cases"])
         assert int(n_diverged) == 0 and np.all(np.isfinite(grad))
         grads[mode] = (float(value), np.asarray(grad))
+    primal, no_grad, _ = o["programs"]["primal"](o["flat"], o["cases"])
+    assert no_grad is None and float(primal) == pytest.approx(grads["forward"][0], rel=1e-12)
     # checkpointed reverse mode and forward mode are one derivative
     assert grads["forward"][0] == pytest.approx(grads["reverse"][0], rel=1e-12)
     np.testing.assert_allclose(grads["forward"][1], grads["reverse"][1], rtol=1e-8,
                                atol=1e-10 * np.max(np.abs(grads["reverse"][1])))
     # central differences of the whole simulation loss along random directions
-    st, init, dyn = o["prepared"]["forward"]
-    f = jax.jit(lambda x: tuning._loss_fn(st, init, o["space"], o["loss"], dyn, o["base"], x, o["cases"])[0])
+    f = lambda x: float(o["programs"]["primal"](x, o["cases"])[0])  # noqa: E731
     rng = np.random.default_rng(0)
     for _ in range(3):
         v = rng.standard_normal(o["flat"].shape[0])
         v /= np.linalg.norm(v)
         h = 1e-5
-        fd = (float(f(o["flat"] + h * v)) - float(f(o["flat"] - h * v))) / (2 * h)
+        fd = (f(o["flat"] + h * v) - f(o["flat"] - h * v)) / (2 * h)
         assert grads["forward"][1] @ v == pytest.approx(fd, rel=1e-6, abs=1e-9)
+
+
+def test_loss_program_metrics_are_the_batch_runs_and_bad_modes_raise(objective):
+    o = objective
+    program = o["programs"]["primal"]
+    m = program.metrics(o["flat"], o["cases"])
+    value, _, (terms, n_diverged) = program(o["flat"], o["cases"])
+    # the per-case metrics the loss is made of: its terms recomputed from them
+    again = LOSS.terms(m, program.args[6], program.args[6], 0.01)
+    assert float(again["total"]) == pytest.approx(float(value), rel=1e-12)
+    assert int(n_diverged) == int(np.sum(np.asarray(m.diverged)))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        ej.loss_program(o["cases"], "arc", "backward")
+    with pytest.raises(ValueError, match="space is for"):
+        ej.loss_program(o["cases"], "pid", "primal", space=ej.gain_space("arc"))
 
 
 TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
