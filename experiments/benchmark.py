@@ -8,8 +8,8 @@ as XLA host devices):
     and the elementwise ceiling: eight independent float64 multiply-add
     chains in one fused loop, sharded over the devices like the batch;
   * the flops per case of one closed-loop evaluation (XLA cost_analysis of
-    the batched right-hand side: plant + ARC law + filter) and of one RK4
-    case-step;
+    the batched right-hand side: plant + ARC law + filter), of one RK4
+    case-step and of the ARC law alone;
   * forward simulation: ARC (reduced valve, continuous control) through
     ``ej.run_batch``, in case-steps/s, its compile time, and the fraction of
     the peak flop rate it reaches, with the RK4 stages as a loop ("scan") and
@@ -18,8 +18,10 @@ as XLA host devices):
     program's temporary memory against steps (metrics only: constant);
   * the gradient of the tuning loss with respect to all tuning parameters, by
     forward mode (one jvp per parameter, batched) and by checkpointed reverse
-    mode, against the primal loss, in case-steps/s at 16 and 256 cases; and
-    the compiled memory of both at 1024 cases x 50,000 steps;
+    mode, against the primal loss, in case-steps/s at 16 and 256 cases
+    (reverse mode also at 1024), the flops of the tuning step, its jvp and its
+    vjp (what each mode must compute), and the compiled memory of both
+    at 1024 cases x 50,000 steps;
   * peers on the same cases, step and horizon (experiments/peers.py): diffrax
     (``diffeqsolve``, classical RK4, fixed step, vmap over cases, sharded the
     same way) and SciPy ``solve_ivp`` (LSODA, RK45) per case on the same
@@ -53,7 +55,7 @@ import numpy as np  # noqa: E402
 
 from ehs_jax import batch  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
-from ehs_jax.simulate import _bind  # noqa: E402
+from ehs_jax.simulate import _bind, _with_fields  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import peers  # noqa: E402
@@ -65,6 +67,7 @@ SIZES = {
     "steps_scaling": ((1024, (0.025, 0.05, 0.1)), (64, (0.01, 0.02))),
     "memory_steps": ((1000, 10_000, 50_000), (100, 1000)),
     "gradients": (((16, 256), 0.04), ((4,), 0.01)),
+    "gradients_reverse": ((1024, 0.04), None),  # reverse mode's gain with the batch (forward mode's would take minutes)
     "gradient_memory": ((1024, 50_000), None),
     "diffrax": ((1024, 0.05), (64, 0.01)),
     "scipy": ((3, 0.05), (1, 0.005)),
@@ -143,22 +146,73 @@ def flop_count(n: int = 64) -> dict:
     arithmetic on shared numbers (gains, bounds, the model: scalars under
     vmap) is not charged to every case.  cost_analysis counts a loop body
     once, and RK4's four stages are a scan over one traced stage, so a
-    case-step costs 4 x rhs + the step's own rest.
+    case-step costs 4 x rhs + the step's own rest.  The loop state is an
+    input: built inside the program, its zeros (xi = 0 at the start) would
+    let XLA fold some of the law away.
     """
     cases = ej.sample_cases(jax.random.key(0), n)
     st, init, dyn = batch.prepare_batch(cases, "arc", t_final=0.01)
+    bound = lambda case: _bind(st, batch._case_dyn(st, dyn, case), init)  # noqa: E731
+    s0 = jax.vmap(lambda case: bound(case)[1])(cases)
 
     def per_case(fn):
-        def one(case):
-            loop, s0 = _bind(st, batch._case_dyn(st, dyn, case), init)
-            return fn(loop, s0)
-        c = _cost(jax.vmap(one), cases)
+        c = _cost(jax.vmap(lambda case, s: fn(bound(case)[0], s)), cases, s0)
         return {k: v / n for k, v in c.items()}
 
     rhs = per_case(lambda loop, s: loop.rhs(0.01, s)[0])
     step = per_case(lambda loop, s: loop.step(s, 3)[0])
     per_step = 4 * rhs["flops"] + (step["flops"] - rhs["flops"])
-    return {"cases": n, "rhs": rhs, "step_body": step, "flops_per_case_step": per_step}
+    # the law alone at the cases' starting points, both partial strategies (the same law)
+    setup = ej.default_benchmark()
+    point = (cases.x0, jnp.zeros(n), cases.theta_hat0, jax.vmap(setup.ref)(jnp.full(n, 0.01)))
+    law = {partials: _cost(jax.vmap(lambda x, xi, th, r, partials=partials: ej.arc_control(
+        x, xi, th, r, setup.model, setup.gains, setup.bounds, partials=partials)[0]), *point)["flops"] / n
+        for partials in ("sparse", "dense")}
+    return {"cases": n, "rhs": rhs, "step_body": step, "flops_per_case_step": per_step, "law": law}
+
+
+def gradient_flop_count(n: int = 64) -> dict:
+    """Flops per case of one RK4 step of the tuning loop, of its jvp and of its vjp (XLA's cost_analysis).
+
+    The step maps (tuning parameters, loop state) to the next state, as in
+    ``ej.loss_program``; the jvp carries one tangent of both, the vjp gives
+    the cotangents of both.  The stages are unrolled so that cost_analysis,
+    which counts a loop body once, sees all of them (the same arithmetic as
+    the stage loop).  From them, the flops per case-step of each gradient
+    against the primal's: forward mode evaluates the tangent part once per
+    parameter; checkpointed reverse mode the step twice (the forward pass and
+    the segment's recomputation) and then its vjp.  Time ratios differ from
+    flop ratios by each program's flop rate (forward mode's 14 batched
+    tangents vectorize better than the primal; reverse mode's residual
+    traffic, worse).
+    """
+    cases = ej.tuning_cases(jax.random.key(1), n)
+    program = ej.loss_program(cases, "arc", "primal", t_final=0.01, stages="unrolled")
+    st, init, space, _, _, dyn, base = program.args
+    # the tuned gains per case, differentiated as such: the program decodes them once per run, not per step
+    decoded = space.decode(program.unravel(program.flat0), base)
+    flats = {name: jnp.broadcast_to(jnp.asarray(getattr(decoded, name)), (n,) + jnp.shape(getattr(decoded, name)))
+             for name in space.names}
+
+    def bound(tuned, case):
+        return _bind(st, batch._case_dyn(st, dyn._replace(gains=_with_fields(base, **tuned)), case), init)
+
+    s0 = jax.vmap(lambda f, c: bound(f, c)[1])(flats, cases)
+    step = jax.vmap(lambda f, s, c: bound(f, c)[0].step(s, 3)[0])
+    ones = lambda tree: jax.tree_util.tree_map(jnp.ones_like, tree)  # noqa: E731
+    primal = _cost(lambda f, s: step(f, s, cases), flats, s0)["flops"] / n
+    tangent = _cost(lambda f, s: jax.jvp(lambda a, b: step(a, b, cases), (f, s), (ones(f), ones(s))), flats, s0)
+
+    def vjp(f, s):
+        out, pullback = jax.vjp(lambda a, b: step(a, b, cases), f, s)
+        return pullback(ones(out))
+    cotangent = _cost(vjp, flats, s0)["flops"] / n
+    p = int(program.flat0.shape[0])  # the tuning parameters (gamma counts 3)
+    jvp = tangent["flops"] / n
+    return {"cases": n, "parameters": p, "step": primal, "jvp": jvp, "vjp": cotangent,
+            "jvp_vs_step": jvp / primal, "vjp_vs_step": cotangent / primal,
+            "forward_mode_flops_vs_primal": (primal + p * (jvp - primal)) / primal,
+            "reverse_mode_flops_vs_primal": (2 * primal + cotangent) / primal}
 
 
 def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float,
@@ -206,21 +260,17 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     return out
 
 
-def _gradient_programs(cases, t_final: float) -> dict:
-    """{mode: ej.LossProgram} of the tuning loss as ej.tune runs it, primal, forward and reverse."""
-    return {mode: ej.loss_program(cases, "arc", mode, t_final=t_final) for mode in ej.GRADIENT_MODES}
-
-
-def gradients(n_cases: int, t_final: float, repeats: int) -> dict:
+def gradients(n_cases: int, t_final: float, repeats: int, modes=ej.GRADIENT_MODES) -> dict:
+    """The tuning loss (primal) and its gradients as ej.tune runs them, in case-steps/s."""
     cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
-    programs = _gradient_programs(cases, t_final)
+    programs = {mode: ej.loss_program(cases, "arc", mode, t_final=t_final) for mode in modes}
     flat = programs["primal"].flat0
     steps = round(t_final / 2e-5)
     out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
     for mode, program in programs.items():
         t = _timed(lambda: program(flat, cases), repeats)
         out[mode] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
-    for mode in ("forward", "reverse"):
+    for mode in set(modes) - {"primal"}:
         out[mode]["cost_vs_primal"] = out[mode]["median_s"] / out["primal"]["median_s"]
     return out
 
@@ -318,7 +368,8 @@ def main() -> None:
     pk["elementwise"] = ew = elementwise_peak(args.repeats, 4096, 200 if q else 2000)
     print(f"elementwise float64 multiply-add chains ({ew['n']} cases, sharded): {ew['gflops']:.1f} GFLOP/s")
     report["flops"] = fl = flop_count()
-    print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}")
+    print(f"flops: rhs {fl['rhs']['flops']:.0f}, case-step {fl['flops_per_case_step']:.0f}, "
+          f"the law {fl['law']['sparse']:.0f} ({fl['law']['dense']:.0f} with dense partials)")
     report["forward_by_stages"] = {}
     for stages in ej.STAGES:
         report["forward_by_stages"][stages] = f = forward(*size["forward"], args.repeats, fl["flops_per_case_step"],
@@ -340,9 +391,16 @@ def main() -> None:
     for row in report["scaling"]["memory_vs_steps"]:
         print(f"  memory {row['cases']} cases x {row['steps']} steps: temp {row.get('temp_size_in_bytes', 0) / 2**20:.1f} MiB")
     grad_sizes, grad_horizon = size["gradients"]
+    report["gradient_flops"] = gf = gradient_flop_count()
+    print(f"flops per case of the tuning step: {gf['step']:.0f}, its jvp {gf['jvp']:.0f} ({gf['jvp_vs_step']:.1f}x), "
+          f"its vjp {gf['vjp']:.0f} ({gf['vjp_vs_step']:.1f}x); so per case-step forward mode does "
+          f"{gf['forward_mode_flops_vs_primal']:.0f}x, reverse mode {gf['reverse_mode_flops_vs_primal']:.1f}x "
+          f"the primal's flops")
     report["gradients"] = [gradients(n, grad_horizon, args.repeats) for n in grad_sizes]
+    if size["gradients_reverse"]:
+        report["gradients"].append(gradients(*size["gradients_reverse"], args.repeats, ("primal", "reverse")))
     for g in report["gradients"]:
-        for mode in ("primal", "forward", "reverse"):
+        for mode in (m for m in ej.GRADIENT_MODES if m in g):
             extra = f", {g[mode]['cost_vs_primal']:.1f}x primal" if mode != "primal" else ""
             print(f"tuning loss {mode:8s} {g['cases']} cases ({g['parameters']} parameters): "
                   f"{g[mode]['case_steps_per_s']:.3g} case-steps/s{extra} (compile {g[mode]['compile_s']:.1f} s)")
