@@ -11,6 +11,13 @@ from pathlib import Path
 __all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path"]
 
 
+def _plain_file_mode() -> int:
+    """The permissions open(path, "w") would give a new file: 0666 less the umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path):
     """Yield a temp path beside ``path``; rename it over ``path`` only on success."""
@@ -20,6 +27,7 @@ def atomic_path(path: Path):
     os.close(fd)
     try:
         yield tmp
+        os.chmod(tmp, _plain_file_mode())  # mkstemp's 0600 would make committed results private
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
