@@ -21,7 +21,7 @@ from .references import FunctionReference, PointToPoint, Sinusoid, from_function
 from .simulate import CONTROLLERS, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
 from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
 from .plots import plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
-from .tuning import (ARC_TUNABLE, GRADIENT_MODES, BackOff, LossProgram, loss_program, back_off, select_validated, PID_TUNABLE, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
+from .tuning import (ARC_TUNABLE, GRADIENT_MODES, REVERSE_FROM_CASES, BackOff, LossProgram, loss_program, back_off, select_validated, PID_TUNABLE, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
                      gains_to_dict, heldout_summary, load_gains, save_gains, tune, tuning_cases)
 from .fastmath import sincos
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
@@ -46,7 +46,7 @@ __all__ = [
     "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",
     "CONTROLLERS", "ClosedLoopODE", "LoopState", "Solution", "Status", "closed_loop_ode", "resolve_controller",
     "simulate",
-    "ARC_TUNABLE", "GRADIENT_MODES", "BackOff", "LossProgram", "loss_program", "back_off", "select_validated", "PID_TUNABLE", "TUNING", "GainSpace", "PeakScreen", "TuneLoss", "TuneResult", "gain_space", "gains_from_dict",
+    "ARC_TUNABLE", "GRADIENT_MODES", "REVERSE_FROM_CASES", "BackOff", "LossProgram", "loss_program", "back_off", "select_validated", "PID_TUNABLE", "TUNING", "GainSpace", "PeakScreen", "TuneLoss", "TuneResult", "gain_space", "gains_from_dict",
     "gains_to_dict", "heldout_summary", "load_gains", "save_gains", "tune", "tuning_cases",
     "filter_coefficients", "initial_planning_error", "reference_with_filter",
     "sincos",

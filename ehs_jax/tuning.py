@@ -43,7 +43,8 @@ from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .simulate import CaseMetrics, _with_fields
 
-__all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "LossProgram", "loss_program", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
+__all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "REVERSE_FROM_CASES", "LossProgram",
+           "loss_program", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
            "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
            "ARC_TUNABLE", "PID_TUNABLE"]
 
@@ -450,7 +451,7 @@ class TuneResult(NamedTuple):
     accepted: (n_steps,) bool.  n_rejected: rejected trials.
     grad_norm: (n_steps,) global norm of the gradient of log(loss).
     step_scale: (n_steps,) backtracking factor of each trial.
-    gradient: "forward" or "reverse".  wall_s: time of all steps, over every
+    gradient: "forward" or "reverse" (the training batch's).  wall_s: time of all steps, over every
     resumed call (compile included; runs checkpointed before this was
     recorded count from their resume).  space: the :class:`GainSpace`.
     """
@@ -540,6 +541,21 @@ def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases) -> C
 _screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
 
 GRADIENT_MODES = ("primal", "forward", "reverse")
+
+REVERSE_FROM_CASES = 64
+"""Batch size from which ``gradient="auto"`` takes reverse mode.  Forward mode
+carries one tangent per parameter, so its cost per case-step stays put while
+reverse mode's falls with the batch: 14 ARC parameters over 2000 steps, one
+process, 2-core machine: 32 cases 1.92 s forward vs 1.98 s reverse, 64 cases
+3.59 vs 2.49 s (reverse mode compiles ~17 s longer), 256 cases 17 vs 6.0 s
+(experiments/benchmark.py)."""
+
+
+def resolve_gradient(gradient: str, n_cases: int) -> str:
+    """The gradient mode for a batch of n_cases: "forward" or "reverse" as given; "auto" picks by batch size."""
+    if gradient == "auto":
+        return "reverse" if n_cases >= REVERSE_FROM_CASES else "forward"
+    return gradient
 
 
 class LossProgram(NamedTuple):
@@ -684,15 +700,15 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
     for name, value in (("n_steps", n_steps), ("batch_size", batch_size), ("checkpoint_every", checkpoint_every)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
-    if gradient not in ("forward", "reverse"):
-        raise ValueError(f"gradient must be 'forward' or 'reverse', got {gradient!r}")
+    if gradient not in ("auto", "forward", "reverse"):
+        raise ValueError(f"gradient must be 'auto', 'forward' or 'reverse', got {gradient!r}")
 
 
 def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
-         optimizer: optax.GradientTransformation | None = None, gradient: str = "forward",
+         optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
          max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, dt: float | None = None,
          t_settle: float | None = None, u_limit: float = 0.03, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
@@ -721,12 +737,12 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         learning_rate to lr_decay * learning_rate over n_steps (1.0:
         constant); or pass ``optimizer``.  The batches are fresh and the max
         or peak terms noisy, so a decay lets the last steps settle.
-      gradient: "forward" (jvp over the parameters; the default, faster
-        for small batches) or "reverse" (checkpointed scan, memory bounded
-        in the horizon; faster for large batches, but its compile takes
-        ~38 s against ~14 s).  Measured for the 14 ARC gains over 2000
-        steps: 16 cases 1.7 s forward vs 2.6 s reverse, 64 cases 4.5 vs
-        3.7 s, 256 cases 21 vs 8.2 s (experiments/benchmark.py).
+      gradient: "forward" (jvp over the parameters; faster for small
+        batches), "reverse" (checkpointed scan, memory bounded in the
+        horizon; faster for large batches, but its compile takes ~33 s
+        against ~14 s) or "auto" (default): reverse mode for a batch of at
+        least :data:`REVERSE_FROM_CASES` cases, forward mode below, decided
+        for the training batch and the screen's top_k separately.
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
       max_diverged: a trial whose batch has more DIVERGED cases than this is
@@ -757,7 +773,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     dt = setup.dt if dt is None else dt
 
     def prepare(n, objective, horizon, settle):
-        return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, gradient, gains=base, setup=setup,
+        return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, resolve_gradient(gradient, n),
+                            gains=base, setup=setup,
                             scenario=scenario, space=space, loss=objective, t_final=horizon, dt=dt, t_settle=settle,
                             u_limit=u_limit)
 
@@ -808,7 +825,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
                       accepted=np.asarray(log["accepted"], dtype=bool),
                       n_rejected=int(np.sum(~np.asarray(log["accepted"], dtype=bool))),
                       grad_norm=as_array(log["grad_norm"]), step_scale=as_array(log["step_scale"]),
-                      gradient=gradient, wall_s=wall, space=space,
+                      gradient=value_and_grad.mode, wall_s=wall, space=space,
                       trials=np.asarray(log["trials"], dtype=float) if log.get("trials") else None)
 
 

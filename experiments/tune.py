@@ -153,7 +153,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in log-gain units")
     ap.add_argument("--lr-decay", type=float, default=0.1,
                     help="final learning rate as a fraction of --lr (cosine decay; 1 = constant)")
-    ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
+    # auto: forward mode at the default 16 cases (as the committed run), reverse mode from 64
+    ap.add_argument("--gradient", choices=("auto", "forward", "reverse"), default="auto")
     ap.add_argument("--reduction", choices=("mean", "cvar", "max"), default="mean")
     ap.add_argument("--alpha", type=float, default=0.9, help="CVaR level")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the batch's worst peak |u| over u_max")

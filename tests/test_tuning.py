@@ -146,12 +146,18 @@ TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
 TUNE_PID = dict(TUNE, loss=LOSS._replace(bound=0.0))  # PID has no Theorem 1 bound
 
 
+def test_auto_gradient_takes_reverse_mode_from_its_batch_size_on():
+    n = ej.REVERSE_FROM_CASES
+    assert [tuning.resolve_gradient("auto", k) for k in (1, n - 1, n, 4 * n)] == ["forward"] * 2 + ["reverse"] * 2
+    assert tuning.resolve_gradient("forward", 4 * n) == "forward" and tuning.resolve_gradient("reverse", 1) == "reverse"
+
+
 def test_tune_reduces_the_loss_and_never_returns_nan_gains():
     fixed = ej.tuning_cases(jax.random.key(5), 2)
     res = ej.tune(jax.random.key(7), "arc", n_steps=4, learning_rate=0.05, sampler=lambda key, n: fixed, **TUNE)
     assert res.loss.shape == (4,) and res.accepted.all() and res.n_rejected == 0
     assert np.all(np.diff(res.loss) < 0)  # on one fixed batch, each step lowers the loss
-    assert res.gradient == "forward" and np.all(np.isfinite(res.grad_norm))
+    assert res.gradient == "forward" and np.all(np.isfinite(res.grad_norm))  # "auto" at 2 cases
     flat = ravel_pytree(ej.gains_to_dict(res.gains))[0]
     assert np.all(np.isfinite(flat))
     # a huge step walks into the stiff region: rejected, backtracked, and the gains stay finite
