@@ -580,6 +580,11 @@ class LossProgram(NamedTuple):
     def mode(self) -> str:
         return self.args[4]
 
+    @property
+    def base(self):
+        """The base gains (those at ``flat0``; the fields outside the space stay these)."""
+        return self.args[6]
+
     def __call__(self, flat, cases):
         return _value_and_grad(*self.args, flat, cases)
 
@@ -792,10 +797,13 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, devices, max_diverged, flat0,
                           u_limit)
 
-    config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt,
-                     scenario, base)
+    # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa
+    config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, value_and_grad.mode, key,
+                     t_final, dt, scenario, base)
     config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
                   u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
+    if screen is not None:
+        config["screen_gradient"] = screen_parts[2].mode
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)

@@ -133,7 +133,7 @@ def test_loss_program_metrics_are_the_batch_runs_and_bad_modes_raise(objective):
     m = program.metrics(o["flat"], o["cases"])
     value, _, (terms, n_diverged) = program(o["flat"], o["cases"])
     # the per-case metrics the loss is made of: its terms recomputed from them
-    again = LOSS.terms(m, program.args[6], program.args[6], 0.01)
+    again = LOSS.terms(m, program.base, program.base, 0.01)
     assert float(again["total"]) == pytest.approx(float(value), rel=1e-12)
     assert int(n_diverged) == int(np.sum(np.asarray(m.diverged)))
     with pytest.raises(ValueError, match="mode must be one of"):
@@ -180,6 +180,13 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path):
     resumed = ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, **TUNE_PID)
     np.testing.assert_array_equal(resumed.loss, straight.loss)
     assert ej.gains_to_dict(resumed.gains) == ej.gains_to_dict(straight.gains)
+    # the checkpoint records the mode "auto" resolved to (forward at 2 cases): an explicit "forward" resumes it
+    explicit = ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, gradient="forward",
+                       **TUNE_PID)
+    np.testing.assert_array_equal(explicit.loss, straight.loss)
+    with pytest.raises(ValueError, match="different tuning configuration"):
+        ej.tune(jax.random.key(11), "pid", n_steps=4, checkpoint_path=path, resume=True, gradient="reverse",
+                **TUNE_PID)
     with pytest.raises(ValueError, match="different tuning configuration"):
         ej.tune(jax.random.key(12), "pid", n_steps=5, checkpoint_path=path, resume=True, **TUNE_PID)
 
