@@ -1,8 +1,13 @@
 """Floating-point precision control.
 
-ehs_jax simulates in float64 by default: the SI state spans about 16 decades
-(x_v ~ 1e-5 m, P_L ~ 1e6 Pa) and the balanced Lyapunov weights span 22
-(w3 ~ 1e-16, w4 ~ 1e6), which float32 cannot resolve.  JAX starts in float32,
+ehs_jax simulates in float64 by default.  The SI state spans about 16
+decades (x_v ~ 1e-5 m, P_L ~ 1e6 Pa) and the balanced gains some 40
+(w3 ~ 1e-16, gamma3 ~ 1e22): all inside float32's range, so float32 runs,
+but with 7 digits through the law's nested partials.  Measured against
+float64 on the same 1024 ARC cases over 0.5 s (experiments/precision.py,
+2-core CPU): the rms error differs by 4.7e-5 relative (median; p95 2.3e-4,
+max 9e-4), the peak current by 2e-5 (median) but by 98 % on one case at the
+stiff corner of Omega_theta, for 1.1-1.2x the speed.  JAX starts in float32,
 so entry points (experiments, notebooks, tests) call :func:`enable_x64` once,
 explicitly, before creating any array.  Importing ehs_jax never changes it.
 """
@@ -38,7 +43,8 @@ def warn_if_not_x64() -> None:
     if not x64_enabled() and not _warned:
         _warned = True
         warnings.warn(
-            "ehs_jax is simulating in float32: the SI-scaled ARC law loses most "
-            "of its accuracy there. Call ehs_jax.enable_x64() at program start.",
+            "ehs_jax is simulating in float32: rms errors differ from float64's by ~1e-4 "
+            "relative and cases near the stiff limit by much more (experiments/precision.py). "
+            "Call ehs_jax.enable_x64() at program start.",
             stacklevel=3,
         )
