@@ -13,7 +13,8 @@ as XLA host devices):
   * forward simulation: ARC (reduced valve, continuous control) through
     ``ej.run_batch``, in case-steps/s, its compile time, and the fraction of
     the peak flop rate it reaches, with the RK4 stages as a loop ("scan") and
-    unrolled ("unrolled"; what ``stages="auto"`` picks for long runs);
+    unrolled ("unrolled"; what ``stages="auto"`` picks for long runs); and
+    the same loop with the PID law, which leaves the ARC law's share of a step;
   * scaling: wall time against cases and against steps, and the compiled
     program's temporary memory against steps (metrics only: constant);
   * the gradient of the tuning loss with respect to all tuning parameters, by
@@ -231,6 +232,18 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
             "fraction_of_elementwise_peak": rate * flops_per_step / 1e9 / elementwise_gflops}
 
 
+def law_share(n_cases: int, t_final: float, repeats: int, stages: str, arc_rate: float) -> dict:
+    """The same run_batch with the PID baseline (the same plant, RK4, reference, disturbance, metrics
+    and guards around a ~10-flop law): what is left of an ARC step is the ARC law and its projection."""
+    cases = ej.sample_cases(jax.random.key(0), n_cases)
+    steps = round(t_final / 2e-5)
+    t = _timed(lambda: ej.run_batch(cases, "pid", t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
+               repeats)
+    rate = n_cases * steps / t["median_s"]
+    return {"cases": n_cases, "steps": steps, "stages": stages, "pid": {**t, "case_steps_per_s": rate},
+            "arc_case_steps_per_s": arc_rate, "arc_law_share_of_step": 1.0 - arc_rate / rate}
+
+
 def scaling(sizes, repeats: int) -> list:
     """Median wall time of run_batch at each (cases, t_final) in sizes."""
     out = []
@@ -381,6 +394,10 @@ def main() -> None:
               f"{f['compile_cached_s']:.1f} s from the disk cache)")
     # the headline: the faster layout (what run_batch's "auto" picks for long runs)
     report["forward"] = max(report["forward_by_stages"].values(), key=lambda r: r["case_steps_per_s"])
+    report["law_share"] = ls = law_share(*size["forward"], args.repeats, report["forward"]["stages"],
+                                         report["forward"]["case_steps_per_s"])
+    print(f"the same loop with the PID law: {ls['pid']['case_steps_per_s']:.3g} case-steps/s, so the ARC law and "
+          f"its projection are {100 * ls['arc_law_share_of_step']:.0f} % of an ARC step")
     ns, t_cases = size["cases_scaling"]
     n_steps, horizons = size["steps_scaling"]
     report["scaling"] = {"cases": scaling([(n, t_cases) for n in ns], args.repeats),
