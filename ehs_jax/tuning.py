@@ -773,18 +773,16 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         if not isinstance(screen, PeakScreen):
             raise ValueError(f"screen must be a PeakScreen or None, got {screen!r}")
         screen.validate()  # before its sizes are used
-    base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
     t_final = setup.t_final if t_final is None else t_final
     dt = setup.dt if dt is None else dt
 
     def prepare(n, objective, horizon, settle):
         return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, resolve_gradient(gradient, n),
-                            gains=base, setup=setup,
-                            scenario=scenario, space=space, loss=objective, t_final=horizon, dt=dt, t_settle=settle,
-                            u_limit=u_limit)
+                            gains=gains, setup=setup, scenario=scenario, space=space, loss=objective,
+                            t_final=horizon, dt=dt, t_settle=settle, u_limit=u_limit)
 
     value_and_grad = prepare(batch_size, loss, t_final, t_settle)
-    flat0, unravel = value_and_grad.flat0, value_and_grad.unravel
+    base, flat0, unravel = value_and_grad.base, value_and_grad.flat0, value_and_grad.unravel
     screen_parts = None
     if screen is not None:
         screened = prepare(screen.top_k, screen, screen.t_final, None)

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -60,6 +59,7 @@ from ehs_jax.simulate import _bind, _with_fields  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import peers  # noqa: E402
+from timing import timed  # noqa: E402
 
 # (full, quick) sizes: (cases, t_final [s]); dt = 2e-5 s throughout
 SIZES = {
@@ -75,29 +75,16 @@ SIZES = {
 }
 
 
-def _timed(fn, repeats: int) -> dict:
-    start = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    runs = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        runs.append(time.perf_counter() - start)
-    median = statistics.median(runs)
-    return {"first_s": first, "median_s": median, "runs_s": runs, "compile_s": max(first - median, 0.0)}
-
-
 def _sharded(tree, n: int):
     return jax.device_put(tree, ej.case_sharding(n))
 
 
 def peak(repeats: int, n: int) -> dict:
     a = np.random.default_rng(0).standard_normal((n, n))
-    numpy_s = _timed(lambda: a @ a, repeats)["median_s"]
+    numpy_s = timed(lambda: a @ a, repeats)["median_s"]
     b = jnp.asarray(a)
     mm = jax.jit(lambda x: x @ x)
-    jax_s = _timed(lambda: mm(b), repeats)["median_s"]
+    jax_s = timed(lambda: mm(b), repeats)["median_s"]
     return {"n": n, "numpy_gflops": 2 * n ** 3 / numpy_s / 1e9, "jax_gflops": 2 * n ** 3 / jax_s / 1e9}
 
 
@@ -128,7 +115,7 @@ def elementwise_peak(repeats: int, n: int, steps: int = 2000, depth: int = 8, ch
 
     run = jax.jit(lambda y: jax.lax.scan(body, y, None, length=steps)[0])
     y0 = _sharded(jnp.asarray(np.random.default_rng(0).uniform(1.0, 2.0, n)), n)
-    t = _timed(lambda: run(y0), repeats)
+    t = timed(lambda: run(y0), repeats)
     flops = n * steps * (2 * depth * chains + 2 * chains - 1)
     return {"n": n, "steps": steps, "depth": depth, "chains": chains, "median_s": t["median_s"],
             "gflops": flops / t["median_s"] / 1e9}
@@ -221,7 +208,7 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
     cases = ej.sample_cases(jax.random.key(0), n_cases)
     steps = round(t_final / 2e-5)
     run = lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases, stages=stages).metrics  # noqa: E731
-    t = _timed(run, repeats)
+    t = timed(run, repeats)
     rate = n_cases * steps / t["median_s"]
     jax.clear_caches()  # the next first call compiles again, now from the persistent cache
     start = time.perf_counter()
@@ -237,7 +224,7 @@ def law_share(n_cases: int, t_final: float, repeats: int, stages: str, arc_rate:
     and guards around a ~10-flop law): what is left of an ARC step is the ARC law and its projection."""
     cases = ej.sample_cases(jax.random.key(0), n_cases)
     steps = round(t_final / 2e-5)
-    t = _timed(lambda: ej.run_batch(cases, "pid", t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
+    t = timed(lambda: ej.run_batch(cases, "pid", t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
                repeats)
     rate = n_cases * steps / t["median_s"]
     return {"cases": n_cases, "steps": steps, "stages": stages, "pid": {**t, "case_steps_per_s": rate},
@@ -249,7 +236,7 @@ def scaling(sizes, repeats: int) -> list:
     out = []
     for n, t_final in sizes:
         cases = ej.sample_cases(jax.random.key(0), n)
-        t = _timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
+        t = timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
         out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
     return out
 
@@ -281,7 +268,7 @@ def gradients(n_cases: int, t_final: float, repeats: int, modes=ej.GRADIENT_MODE
     steps = round(t_final / 2e-5)
     out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
     for mode, program in programs.items():
-        t = _timed(lambda: program(flat, cases), repeats)
+        t = timed(lambda: program(flat, cases), repeats)
         out[mode] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
     for mode in set(modes) - {"primal"}:
         out[mode]["cost_vs_primal"] = out[mode]["median_s"] / out["primal"]["median_s"]
@@ -306,11 +293,11 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
     for stages in ej.STAGES:
         run_ours = lambda stages=stages: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases,  # noqa: E731
                                                       stages=stages).metrics
-        t = _timed(run_ours, repeats)
+        t = timed(run_ours, repeats)
         ours[stages] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
     final_e = np.asarray(run_ours().final_e)
     run = peers.diffrax_batch(_sharded(cases, n_cases), setup, t_final)
-    theirs = _timed(run, repeats)
+    theirs = timed(run, repeats)
     err = np.asarray(run())
     best = min(ours, key=lambda k: ours[k]["median_s"])
     return {"cases": n_cases, "steps": steps, "ehs_jax": ours[best], "ehs_jax_stages": best,

@@ -26,14 +26,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import timed  # noqa: E402
 
 PRECISIONS = ("float64", "float32")
 DT = 2e-5
@@ -71,19 +72,10 @@ def _worker(precision: str, cases_file: str, sizes, steps: int, repeats: int, er
                                                          for f in ("rms_e", "max_u", "status")}, "speed": []}
     for n in sizes:
         cases = ej.sample_cases(jax.random.key(1), n)
-        run = lambda: ej.run_batch(cases, "arc", t_final=steps * DT, chunk_size=n).metrics.rms_e  # noqa: E731
-        start = time.perf_counter()
-        jax.block_until_ready(run())
-        first = time.perf_counter() - start
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            jax.block_until_ready(run())
-            times.append(time.perf_counter() - start)
-        median = statistics.median(times)
-        result["speed"].append({"cases": n, "steps": steps, "median_s": median, "first_call_s": first,
-                                "case_steps_per_s": n * steps / median})
-        print(f"  {precision} {n} cases x {steps} steps: {n * steps / median:.3g} case-steps/s", flush=True)
+        t = timed(lambda: ej.run_batch(cases, "arc", t_final=steps * DT, chunk_size=n).metrics.rms_e, repeats)
+        rate = n * steps / t["median_s"]
+        result["speed"].append({"cases": n, "steps": steps, **t, "case_steps_per_s": rate})
+        print(f"  {precision} {n} cases x {steps} steps: {rate:.3g} case-steps/s", flush=True)
     with open(out_file, "w") as f:
         json.dump(result, f)
 
