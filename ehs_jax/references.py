@@ -46,7 +46,7 @@ def sinusoid(amplitude: Array = 0.05, freq_hz: Array = 1.0, phase: Array = 0.0, 
 # Degree-9 "smoothstep": s(0)=0, s(1)=1 and derivatives 1..4 vanish at both
 # ends, so a move made of it has continuous x_Ld^(4) everywhere.
 _STEP = np.polynomial.Polynomial([0, 0, 0, 0, 0, 126, -420, 540, -315, 70])
-_STEP_DERIVS = tuple(tuple(_STEP.deriv(k).coef) if k else tuple(_STEP.coef) for k in range(5))
+_STEP_DERIVS = tuple(tuple(_STEP.deriv(k).coef) for k in range(5))
 
 
 class PointToPoint(NamedTuple):

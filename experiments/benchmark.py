@@ -127,6 +127,11 @@ def _cost(fn, *args) -> dict:
     return {"flops": float(c.get("flops", np.nan)), "transcendentals": float(c.get("transcendentals", np.nan))}
 
 
+def _case_loop(st, init: bool, dyn, case):
+    """(closed loop, initial state) of one case, as the batch binds it: what the flop counts differentiate."""
+    return _bind(st, batch._case_dyn(st, dyn, case), init)
+
+
 def flop_count(n: int = 64) -> dict:
     """Flops per case of one right-hand side and of one RK4 step (XLA's cost_analysis).
 
@@ -140,7 +145,7 @@ def flop_count(n: int = 64) -> dict:
     """
     cases = ej.sample_cases(jax.random.key(0), n)
     st, init, dyn = batch.prepare_batch(cases, "arc", t_final=0.01)
-    bound = lambda case: _bind(st, batch._case_dyn(st, dyn, case), init)  # noqa: E731
+    bound = lambda case: _case_loop(st, init, dyn, case)  # noqa: E731
     s0 = jax.vmap(lambda case: bound(case)[1])(cases)
 
     def per_case(fn):
@@ -183,7 +188,7 @@ def gradient_flop_count(n: int = 64) -> dict:
              for name in space.names}
 
     def bound(tuned, case):
-        return _bind(st, batch._case_dyn(st, dyn._replace(gains=_with_fields(base, **tuned)), case), init)
+        return _case_loop(st, init, dyn._replace(gains=_with_fields(base, **tuned)), case)
 
     s0 = jax.vmap(lambda f, c: bound(f, c)[1])(flats, cases)
     step = jax.vmap(lambda f, s, c: bound(f, c)[0].step(s, 3)[0])
