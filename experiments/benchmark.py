@@ -208,11 +208,16 @@ def gradient_flop_count(n: int = 64) -> dict:
             "reverse_mode_flops_vs_primal": (2 * primal + cotangent) / primal}
 
 
+def _batch_run(controller: str, n_cases: int, t_final: float, stages: str = "auto"):
+    """(run, steps): run() -> the metrics of ej.run_batch on n_cases benchmark cases, one chunk."""
+    cases = ej.sample_cases(jax.random.key(0), n_cases)
+    return (lambda: ej.run_batch(cases, controller, t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
+            round(t_final / 2e-5))
+
+
 def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, peak_gflops: float,
             elementwise_gflops: float, stages: str) -> dict:
-    cases = ej.sample_cases(jax.random.key(0), n_cases)
-    steps = round(t_final / 2e-5)
-    run = lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases, stages=stages).metrics  # noqa: E731
+    run, steps = _batch_run("arc", n_cases, t_final, stages)
     t = timed(run, repeats)
     rate = n_cases * steps / t["median_s"]
     jax.clear_caches()  # the next first call compiles again, now from the persistent cache
@@ -227,10 +232,8 @@ def forward(n_cases: int, t_final: float, repeats: int, flops_per_step: float, p
 def law_share(n_cases: int, t_final: float, repeats: int, stages: str, arc_rate: float) -> dict:
     """The same run_batch with the PID baseline (the same plant, RK4, reference, disturbance, metrics
     and guards around a ~10-flop law): what is left of an ARC step is the ARC law and its projection."""
-    cases = ej.sample_cases(jax.random.key(0), n_cases)
-    steps = round(t_final / 2e-5)
-    t = timed(lambda: ej.run_batch(cases, "pid", t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
-               repeats)
+    run, steps = _batch_run("pid", n_cases, t_final, stages)
+    t = timed(run, repeats)
     rate = n_cases * steps / t["median_s"]
     return {"cases": n_cases, "steps": steps, "stages": stages, "pid": {**t, "case_steps_per_s": rate},
             "arc_case_steps_per_s": arc_rate, "arc_law_share_of_step": 1.0 - arc_rate / rate}
@@ -240,9 +243,8 @@ def scaling(sizes, repeats: int) -> list:
     """Median wall time of run_batch at each (cases, t_final) in sizes."""
     out = []
     for n, t_final in sizes:
-        cases = ej.sample_cases(jax.random.key(0), n)
-        t = timed(lambda: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n).metrics, repeats)
-        out.append({"cases": n, "steps": round(t_final / 2e-5), **t})
+        run, steps = _batch_run("arc", n, t_final)
+        out.append({"cases": n, "steps": steps, **timed(run, repeats)})
     return out
 
 
