@@ -8,7 +8,8 @@ The parametric uncertainty is the paper's: theta = (1/m, d_n, 4 beta_e/Vt)
 uniform over Omega_theta (:class:`~ehs_jax.Bounds`).  The uncertain
 nonlinearity d~ = d - d_n is a bounded time function whose amplitude budget
 keeps Assumption 1, |d~| <= delta_d, true including the friction mismatch
-(Coulomb plant vs. tanh model, at most Fc/m).
+(the plant's Stribeck or Coulomb law against the controller's tanh model: at
+most max(F_brk, Fc)/m, :attr:`~ehs_jax.PlantParams.friction_bound`).
 """
 
 from __future__ import annotations
@@ -162,7 +163,8 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
         d_n = theta2 is uniform over [theta2min, theta2max] in every case.
       n_tones: tones per case (K).  band: (omega_min, omega_max) [rad/s].
       amplitude: the budget of sum |a_k| [m/s^2]; each case draws its level
-        uniformly in [0, budget).  Default: delta_d - max Fc/m over the case,
+        uniformly in [0, budget).  Default: delta_d - max over the cases of
+        max(F_brk, Fc)/m,
         so that |d~| including the friction mismatch stays <= delta_d.
       spreads: :class:`Spreads` of the unadapted plant parameters.
       x0_spread: (4,) half-widths of a uniform initial state around rest
@@ -186,18 +188,21 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
     sp = spreads
     fields = {name: _spread(keys[3 + i], n, getattr(model, name), getattr(sp, name))
               for i, name in enumerate(Spreads._fields)}
-    fields.update(m=1.0 / theta[:, 0], beta_e=theta[:, 2] * model.Vt / 4.0)
+    fc_ratio = fields["Fc"] / model.Fc if float(model.Fc) > 0 else 1.0
+    fields.update(m=1.0 / theta[:, 0], beta_e=theta[:, 2] * model.Vt / 4.0,
+                  F_brk=model.F_brk * fc_ratio)  # the breakaway force spreads with Fc
     others = {f: jnp.full((n,), getattr(model, f), jnp.result_type(float))
               for f in PlantParams.__dataclass_fields__ if f not in fields}
     plant = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model),
                                          [({**fields, **others})[f] for f in PlantParams.__dataclass_fields__])
 
-    friction_gap = fields["Fc"] / fields["m"]
+    friction_gap = jnp.maximum(fields["F_brk"], fields["Fc"]) / fields["m"]
     if amplitude is None:
         budget = float(bounds.delta_d) - float(jnp.max(friction_gap))
         if budget <= 0:
             raise ValueError(f"delta_d = {bounds.delta_d} leaves no room for d~ beyond the friction mismatch "
-                             f"Fc/m up to {float(jnp.max(friction_gap)):.3g} m/s^2; pass amplitude explicitly")
+                             f"max(F_brk, Fc)/m up to {float(jnp.max(friction_gap)):.3g} m/s^2; pass amplitude "
+                             "explicitly")
     else:
         v.nonnegative("amplitude", amplitude)
         budget = float(amplitude)

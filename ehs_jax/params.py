@@ -59,7 +59,9 @@ class PlantParams:
 
     Fields:
       m [kg] load mass; A [m^2] ram area; b [N s/m] viscous damping;
-      Fc [N] Coulomb friction; v_s [m/s] tanh smoothing velocity (smooth model only);
+      Fc [N] Coulomb friction; v_s [m/s] tanh smoothing velocity of the controller's
+      friction model Fc tanh(v/v_s); F_brk [N] breakaway force and v_brk [m/s]
+      breakaway velocity of the true plant's Stribeck friction (F_brk >= Fc);
       Vt [m^3] total volume; beta_e [Pa] bulk modulus; Ctm [m^3/(s Pa)] leakage;
       kq [m^2/(s sqrt(Pa))] = C_d w / sqrt(rho); Ps [Pa] supply pressure;
       tau [s], K [m/A]: reduced first-order valve (5);
@@ -73,6 +75,8 @@ class PlantParams:
     b: Array = 80.0
     Fc: Array = 10.0
     v_s: Array = 0.01
+    F_brk: Array = 12.0
+    v_brk: Array = 1e-3
     Vt: Array = 2e-4
     beta_e: Array = 2e8
     Ctm: Array = 5e-12
@@ -86,11 +90,20 @@ class PlantParams:
     valve_a0: Array = 4.03e9
 
     def __post_init__(self):
-        for name in ("m", "A", "Vt", "beta_e", "kq", "Ps", "tau", "K", "v_s",
+        for name in ("m", "A", "Vt", "beta_e", "kq", "Ps", "tau", "K", "v_s", "v_brk",
                      "valve_b0", "valve_a2", "valve_a1", "valve_a0"):
             v.positive(f"PlantParams.{name}", getattr(self, name))
-        for name in ("b", "Fc", "Ctm"):
+        for name in ("b", "Fc", "Ctm", "F_brk"):
             v.nonnegative(f"PlantParams.{name}", getattr(self, name))
+        fc, brk = v.concrete(self.Fc), v.concrete(self.F_brk)
+        if fc is not None and brk is not None and not np.all(brk >= fc):
+            raise ValueError(f"PlantParams.F_brk (breakaway force) must be >= Fc, got F_brk={self.F_brk!r}, "
+                             f"Fc={self.Fc!r}")
+
+    @property
+    def friction_bound(self):
+        """max over v of |F_plant - F_model| [N] for every friction law here: max(F_brk, Fc)."""
+        return jnp.maximum(self.F_brk, self.Fc)
 
     @property
     def theta3(self):

@@ -7,6 +7,14 @@ with the paper's third-order servovalve (4) as unmodeled dynamics.
 The load flow (3) is evaluated with the pressure drop clipped at zero, so that
 |P_L| >= P_s gives zero flow instead of a NaN; the simulator reports that event
 in its per-case status (:data:`ehs_jax.Status.PRESSURE_LIMIT`).
+
+Friction (:func:`friction`) has three laws.  The controller models
+Fc tanh(v/v_s) (Remark 4).  The true plant's default is Simscape's
+Translational Friction law ("stribeck"): a breakaway peak F_brk at v_brk,
+Coulomb friction Fc regularized over v_brk/10, smooth everywhere, so an
+error-controlled integrator follows it through velocity reversals.  Fc sgn(v)
+("coulomb") is kept for the fixed-step RK4 engine, where the jump at v = 0
+costs one step's accuracy; an adaptive solver would chatter there.
 """
 
 from __future__ import annotations
@@ -14,22 +22,40 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import jax.numpy as jnp
+import numpy as np
 
 from .params import PlantParams
 
-__all__ = ["friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full", "FrictionModel"]
+__all__ = ["friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full", "FrictionModel",
+           "FRICTION_MODELS"]
 
 Array = Any
-FrictionModel = Literal["coulomb", "tanh"]
+FrictionModel = Literal["stribeck", "coulomb", "tanh"]
+FRICTION_MODELS = ("stribeck", "coulomb", "tanh")
+"""The friction laws of :func:`friction`; "coulomb" is discontinuous (fixed-step engine only)."""
+
+_SQRT_2E = float(np.sqrt(2.0 * np.e))
 
 
-def friction(v: Array, p: PlantParams, model: FrictionModel = "coulomb") -> Array:
-    """Coulomb friction force [N]: Fc sgn(v) ("coulomb") or Fc tanh(v/v_s) ("tanh", Remark 4)."""
+def friction(v: Array, p: PlantParams, model: FrictionModel = "stribeck") -> Array:
+    """Friction force [N] at velocity v [m/s], viscous part b v excluded (the plant adds it).
+
+    * "stribeck" (the true plant's default; Simscape Translational Friction):
+      sqrt(2e) (F_brk - Fc) exp(-(v/v_St)^2) v/v_St + Fc tanh(v/v_Coul), with
+      v_St = sqrt(2) v_brk and v_Coul = v_brk/10: the force peaks at F_brk
+      near v = v_brk and falls to Fc beyond (the Stribeck hump).
+    * "coulomb": Fc sgn(v).
+    * "tanh": Fc tanh(v/v_s), the controller's model (Remark 4).
+    """
+    if model == "stribeck":
+        v_st = np.sqrt(2.0) * p.v_brk
+        hump = _SQRT_2E * (p.F_brk - p.Fc) * jnp.exp(-((v / v_st) ** 2)) * (v / v_st)
+        return hump + p.Fc * jnp.tanh(v / (0.1 * p.v_brk))
     if model == "coulomb":
         return p.Fc * jnp.sign(v)
     if model == "tanh":
         return p.Fc * jnp.tanh(v / p.v_s)
-    raise ValueError(f"friction model must be 'coulomb' or 'tanh', got {model!r}")
+    raise ValueError(f"friction model must be one of {FRICTION_MODELS}, got {model!r}")
 
 
 def load_flow_gain(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
@@ -58,7 +84,7 @@ def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel
 
 
 def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
-              friction_model: FrictionModel = "coulomb") -> Array:
+              friction_model: FrictionModel = "stribeck") -> Array:
     """Time derivative of the reduced-valve plant (6).
 
     Args:
@@ -66,7 +92,7 @@ def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
       u: valve current [A], scalar.
       p: true plant parameters.
       d: disturbance acceleration [m/s^2] added to dv (the paper's d(t, x1, x2)).
-      friction_model: "coulomb" (true plant, default) or "tanh" (smooth).
+      friction_model: "stribeck" (true plant, default), "coulomb" or "tanh" (:func:`friction`).
     Returns:
       (4,) dx/dt.
     """
@@ -76,7 +102,7 @@ def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
 
 
 def plant_rhs_full(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
-                   friction_model: FrictionModel = "coulomb") -> Array:
+                   friction_model: FrictionModel = "stribeck") -> Array:
     """Time derivative of the plant with the full third-order servovalve (4).
 
     Args:

@@ -1,10 +1,14 @@
-"""Closed-loop simulation: plant + controller + trajectory filter, RK4 through ``lax.scan``.
+"""Closed-loop simulation: plant + controller + trajectory filter on an integration engine.
 
 :func:`simulate` is pure: it runs under ``jit``, ``vmap`` (over any numeric
-field of its inputs) and ``grad``.  Static configuration (horizon, step,
-valve order, controller family, sampling, saving) is kept apart from traced
-numbers, and the compiled program is cached per static configuration, so a
-second call with new numbers does not recompile.
+field of its inputs) and ``grad``.  Static configuration (horizon, solver,
+tolerances, valve order, controller family, sampling, saving) is kept apart
+from traced numbers, and the compiled program is cached per static
+configuration, so a second call with new numbers does not recompile.
+
+The engine is a strategy chosen by ``solver=`` (:mod:`ehs_jax.solvers`):
+diffrax's error-controlled solvers (:mod:`ehs_jax.adaptive`, the default)
+or the fixed-step RK4 ``lax.scan`` of the first version (here).
 
 Failures inside a run never raise: each case carries a :class:`Status`
 bit-field.  Bad configuration raises ``ValueError`` before anything runs.
@@ -13,8 +17,6 @@ bit-field.  Bad configuration raises ``ValueError`` before anything runs.
 from __future__ import annotations
 
 import dataclasses
-import enum
-from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -24,16 +26,18 @@ from jax.flatten_util import ravel_pytree
 
 from . import _tree
 from ._validation import concrete
-from .arc import _MIN_DROP_FRACTION, AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control
-from .integrators import STAGES, rk4_stability, rk4_step
+from .adaptive import run_adaptive
+from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig
+from .integrators import rk4_stability
 from .params import ARCGains, Bounds, PIDGains, PlantParams
-from .pid import pid_control
-from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
+from .plant import FRICTION_MODELS
 from .precision import warn_if_not_x64
-from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
+from .loop import LoopState, _bind, _Dyn, _finite, _Loop, _Record, _Static
+from .solution import CaseMetrics, Solution, Status, diverged, failed
+from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, resolve_solver
 
 __all__ = ["Status", "Solution", "CaseMetrics", "LoopState", "simulate", "CONTROLLERS", "resolve_controller",
-           "ClosedLoopODE", "closed_loop_ode"]
+           "ClosedLoopODE", "closed_loop_ode", "diverged", "failed"]
 
 Array = Any
 
@@ -41,300 +45,6 @@ CONTROLLERS: dict[str, ARCConfig | str] = {
     "arc": ARC, "drc": DRC, "ac": AC, "nominal": NOMINAL, "arc-practical": ARC_PRACTICAL, "pid": "pid",
 }
 """Named controllers: the ARC family as configurations of one law, plus the PID baseline."""
-
-
-class Status(enum.IntFlag):
-    """Per-case outcome bits of a simulation (``Solution.status``)."""
-
-    OK = 0
-    DIVERGED = 1
-    """A state became non-finite or |x_L - x_Ld| exceeded ``divergence_threshold``;
-    the trajectory holds its last good state from then on."""
-    PRESSURE_LIMIT = 2
-    """|P_L| reached P_s at some step (the valve flow model (3) breaks down there)."""
-
-
-class LoopState(NamedTuple):
-    """Integrated closed-loop state."""
-
-    x: Array          # (nx,) plant state, nx = 4 (reduced valve) or 6 (full valve)
-    xi: Array         # () integral of the tracking error seen by the controller [m s]
-    theta_hat: Array  # (3,) parameter estimates
-    ed: Array         # (4,) planning error x1d - x_Ld and derivatives (trajectory filter)
-
-
-class CaseMetrics(NamedTuple):
-    """Scalar summaries of one run, accumulated at every control update (and t_final).
-
-    rms_e, max_e: RMS and max of |e| = |x_L - x_Ld| over t >= t_settle [m].
-    final_e: |e(t_final)| [m].  max_u: max |u| applied [A].
-    rms_u: RMS of u over the run [A] (control effort).
-    sat_frac: fraction of control updates with |u| >= u_limit.
-    u_excess: RMS over the run of max(|u| - u_limit, 0) [A]: a differentiable
-      measure of how far u leaves the valve's range (tuning penalizes it).
-    max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
-      theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
-    max_pressure: max over the run of |P_L| / P_s of the true plant: the
-      actuator's force headroom.  Near 1 the valve's flow gain sqrt(P_s - |P_L|)
-      vanishes, the law's inversion of it asks for ever more current and the
-      loop stiffens (a run that gets there at a too large dt diverges).
-    status: int32 :class:`Status` bits.  Metrics of a DIVERGED run describe it
-      up to the failure only.
-    """
-
-    rms_e: Array
-    max_e: Array
-    final_e: Array
-    max_u: Array
-    rms_u: Array
-    sat_frac: Array
-    u_excess: Array
-    max_V4_ratio: Array
-    max_pressure: Array
-    status: Array
-
-    @property
-    def diverged(self) -> Array:
-        """Bool per case: the run diverged (:attr:`Status.DIVERGED`)."""
-        return diverged(self.status)
-
-
-def diverged(status: Array) -> Array:
-    """Bool per case of int32 :class:`Status` bits (NumPy or JAX): the run diverged."""
-    return (status & int(Status.DIVERGED)) != 0
-
-
-class Solution(NamedTuple):
-    """Result of :func:`simulate`; arrays over the n saved times (leading axis).
-
-    t (n,) [s]; x (n, nx) true plant state; u (n,) applied current [A];
-    e (n,) = x_L - x_Ld [m]; e1 (n,) = x_L - x1d [m] (x1d: filter output);
-    x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
-    state; V4_bound (n,) Theorem 1 A bound; theta_hat (n, 3); z (n, 3) =
-    (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
-    int32 :class:`Status` bits; metrics :class:`CaseMetrics` accumulated
-    at every control update (not only the saved ones).  V4, V4_bound, z,
-    u_a, u_s are NaN for PID.  Control-side values (u, V4, z) at time t are
-    those computed from the state at t.
-    """
-
-    t: Array
-    x: Array
-    u: Array
-    e: Array
-    e1: Array
-    x_ref: Array
-    V4: Array
-    V4_bound: Array
-    theta_hat: Array
-    z: Array
-    u_a: Array
-    u_s: Array
-    status: Array
-    metrics: CaseMetrics
-
-    @property
-    def ok(self) -> Array:
-        """True where the run neither diverged nor hit the pressure limit."""
-        return self.status == Status.OK
-
-
-class _Record(NamedTuple):
-    x: Array
-    u: Array
-    e: Array
-    e1: Array
-    x_ref: Array
-    V4: Array
-    theta_hat: Array
-    z: Array
-    u_a: Array
-    u_s: Array
-
-
-@dataclass(frozen=True)
-class _Static:
-    law: str              # "arc" | "pid"
-    valve: str            # "reduced" | "full"
-    plant_friction: str   # "coulomb" | "tanh"
-    dt: float             # plant integration step [s]
-    n_control: int        # number of control updates (continuous: = plant steps)
-    n_sub: int            # plant steps per control update; 0 = continuous-time control
-    save_every: int       # control updates per saved point
-    saturate: bool
-    noisy: bool
-    ref: _tree.Static
-    dist: _tree.Static | None
-    drift: bool = False      # beta_e drifts linearly in time
-    keep: tuple = ()         # record fields returned as trajectories (() = metrics only)
-    checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
-    partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
-    stages: str = "scan"      # RK4 stage layout (integrators.rk4_step)
-
-
-class _Dyn(NamedTuple):
-    plant: PlantParams
-    model: PlantParams
-    gains: ARCGains | PIDGains
-    bounds: Bounds | None
-    config: ARCConfig | None
-    ref: list
-    dist: list | None
-    theta_hat0: Array
-    x0: Array
-    u_max: Array | None
-    noise_std: Array | None
-    noise_key: Array | None
-    e_max: Array
-    beta_drift: Array  # relative drift rate of beta_e [1/s]
-    t_settle: Array    # start of the e metrics [s]
-    u_limit: Array     # current counted by sat_frac [A]
-
-
-class _Loop(NamedTuple):
-    """The closed loop's pieces, bound to one configuration."""
-
-    st: _Static
-    dyn: _Dyn
-    ref: Callable
-    dist: Callable | None
-    transition: Array  # (4, 4) exact ZOH transition of the trajectory filter over control_dt
-
-    @property
-    def sampled(self) -> bool:
-        return self.st.n_sub > 0
-
-    @property
-    def control_dt(self) -> float:
-        return self.st.dt * max(self.st.n_sub, 1)
-
-    def r(self, t, ed):
-        ref_t = self.ref(t)
-        if self.st.law == "pid":
-            return ref_t
-        return reference_with_filter(ref_t, ed, self.dyn.gains.filter_pole)
-
-    def ed_dot(self, ed):
-        if self.st.law == "pid":
-            return jnp.zeros_like(ed)
-        return filter_derivative(ed, self.dyn.gains.filter_pole)
-
-    def noise(self, k):
-        if not self.st.noisy:
-            return 0.0
-        key = jax.random.fold_in(self.dyn.noise_key, k)
-        return self.dyn.noise_std * jax.random.normal(key, (4,), dtype=self.dyn.x0.dtype)
-
-    def control(self, meas, xi, theta_hat, r):
-        """(u applied, theta_hat_dot, (V4, z, u_a, u_s))."""
-        d = self.dyn
-        if self.st.law == "pid":
-            u = pid_control(meas, xi, r, d.gains)
-            nan = jnp.full_like(u, jnp.nan)
-            out = (jnp.zeros_like(theta_hat), (nan, jnp.stack([nan, nan, nan]), nan, nan))
-        else:
-            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config,
-                                       self.st.partials)
-            out = (thd, (diag["V4"], jnp.stack([diag["z2"], diag["z3"], diag["z4"]]), diag["u_a"], diag["u_s"]))
-        if self.st.saturate:
-            u = jnp.clip(u, -d.u_max, d.u_max)
-        return (u,) + out
-
-    # With the reduced valve the loop integrates Q_L in place of x_v.  The ARC
-    # law's u jumps where x_v changes sign (g3 does), so x_v' is discontinuous
-    # there, but Q_L' = dQ_L/dx3 x3' + g3 x_v' is continuous: in these
-    # coordinates RK4 keeps its order across valve reversals.
-    def to_physical(self, xs):
-        """Integrated plant coordinates -> (x_L, v, P_L, x_v[, x_v', x_v''])."""
-        if self.st.valve == "full":
-            return xs
-        p = self.dyn.plant
-        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(Q_L) = sgn(x_v)
-        return xs.at[3].set(xs[3] / g3)
-
-    def from_physical(self, x):
-        if self.st.valve == "full":
-            return x
-        return x.at[3].set(load_flow(x[2], x[3], self.dyn.plant))
-
-    def plant_at(self, t) -> PlantParams:
-        """The true plant at time t: beta_e(t) = beta_e (1 + beta_drift t) when drifting."""
-        p = self.dyn.plant
-        if not self.st.drift:
-            return p
-        return _with_fields(p, beta_e=p.beta_e * (1.0 + self.dyn.beta_drift * t))
-
-    def plant_rhs(self, t, xs, u):
-        """d/dt of the integrated plant coordinates."""
-        x = self.to_physical(xs)
-        d = 0.0 if self.dist is None else self.dist(t, x)
-        p = self.plant_at(t)
-        if self.st.valve == "full":
-            return plant_rhs_full(x, u, p, d, self.st.plant_friction)
-        dx = plant_rhs(x, u, p, d, self.st.plant_friction)
-        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, p), (x[2], x[3]), (dx[2], dx[3]))
-        return dx.at[3].set(dQ)
-
-    def rhs(self, t, s: LoopState, noise=0.0):
-        """Continuous-time closed loop: (dS/dt, record at (t, s))."""
-        r = self.r(t, s.ed)
-        meas = self.to_physical(s.x)[:4] + noise
-        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
-        ds = LoopState(self.plant_rhs(t, s.x, u), meas[0] - r[0], thd, self.ed_dot(s.ed))
-        return ds, self.record(t, s, r, u, law)
-
-    def record(self, t, s, r, u, law):
-        x_ref = self.ref(t)[0]
-        V4, z, u_a, u_s = law
-        x = self.to_physical(s.x)
-        return _Record(x, u, x[0] - x_ref, x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
-
-    def step(self, s: LoopState, k):
-        """One control update k -> k+1: (next state, record at step start)."""
-        t = jnp.asarray(k, self.dyn.x0.dtype) * self.control_dt
-        if not self.sampled:
-            return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True,
-                            stages=self.st.stages)
-        r = self.r(t, s.ed)
-        meas = self.to_physical(s.x)[:4] + self.noise(k)
-        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
-
-        def substep(x, j):
-            tj = t + jnp.asarray(j, t.dtype) * self.st.dt
-            return rk4_step(lambda tt, xx: self.plant_rhs(tt, xx, u), tj, x, self.st.dt, stages=self.st.stages), None
-
-        x_next, _ = jax.lax.scan(substep, s.x, jnp.arange(self.st.n_sub))
-        Ts = self.control_dt
-        ed_next = self.transition @ s.ed
-        s_next = LoopState(x_next, s.xi + Ts * (meas[0] - r[0]), s.theta_hat + Ts * thd, ed_next)
-        return s_next, self.record(t, s, r, u, law)
-
-
-def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopState]:
-    """The closed loop for one configuration, and its initial state."""
-    ref = _tree.combine(dyn.ref, st.ref)
-    dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
-    x0 = dyn.x0
-    filtered = st.law != "pid"
-    loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=x0.dtype))
-    if filtered and loop.sampled:  # loop-invariant: computed once here, not per control update
-        loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(dyn.gains.filter_pole) * loop.control_dt))
-    if filtered and init_trajectory:
-        ed0 = initial_planning_error(x0[:4], dyn.theta_hat0, ref(jnp.zeros((), x0.dtype)), dyn.model, dyn.bounds)
-    else:
-        ed0 = jnp.zeros(4, x0.dtype)
-    return loop, LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
-
-
-def _with_fields(obj, **changes):
-    """A copy of a parameter pytree with some leaves replaced, without re-validation (traced values)."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(obj)
-    new = [changes.get(path[0].name, leaf) for path, leaf in leaves]
-    return jax.tree_util.tree_unflatten(treedef, new)
-
-
-def _finite(tree) -> Array:
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
 
 
 class _Acc(NamedTuple):
@@ -371,12 +81,13 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
                 abs_e)
 
 
-def _metrics(acc: _Acc, status: Array, law: str) -> CaseMetrics:
+def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array) -> CaseMetrics:
     ratio = jnp.full_like(acc.max_ratio, jnp.nan) if law == "pid" else acc.max_ratio
     return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
                        final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
                        sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
-                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, status=status)
+                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, n_steps=n_steps,
+                       n_rejected=jnp.zeros_like(n_steps), t_end=t_end, status=status)
 
 
 def _safe_sqrt(x: Array) -> Array:
@@ -397,7 +108,16 @@ def _record_zeros(nx: int, dtype) -> "_Record":
 
 
 def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
-    """(CaseMetrics, {field: (n_save + 1, ...)} of st.keep, or None when keep is empty).
+    """(CaseMetrics, {field: (n_save, ...)} of st.keep, or None when keep is empty), on st.solver's engine."""
+    if st.solver.adaptive:
+        loop, s0 = _bind(st, dyn, init_trajectory)
+        s0 = jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, dyn))
+        return run_adaptive(loop, s0, st.solver, save_ts=st.save_ts, save_every=st.save_every, keep=st.keep)
+    return _run_rk4(st, init_trajectory, dyn)
+
+
+def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
+    """The fixed-step engine: (CaseMetrics, {field: (n_save + 1, ...)} of st.keep, or None when keep is empty).
 
     The scan runs n_segments + 1 segments of S control updates; updates
     k >= n_steps do not advance the state, and k = n_steps contributes the
@@ -410,7 +130,7 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
     dtype = dyn.x0.dtype
 
     def guarded(carry, k):
-        s, status, acc = carry
+        s, status, t_end, acc = carry
         s_new, rec = loop.step(s, k)
         live = k < n_steps
         diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max))
@@ -418,9 +138,11 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
         hit_pressure = jnp.abs(s_next.x[2]) >= dyn.plant.Ps
         flags = jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
-        updated = _accumulate(acc, rec, jnp.asarray(k, dtype) * loop.control_dt, loop)
+        t = jnp.asarray(k, dtype) * loop.control_dt
+        updated = _accumulate(acc, rec, t, loop)
         acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k <= n_steps, a, b), updated, acc)
-        return (s_next, status | flags.astype(jnp.int32), acc), rec
+        t_end = jnp.where(advance, t + loop.control_dt, t_end)
+        return (s_next, status | flags.astype(jnp.int32), t_end, acc), rec
 
     if st.checkpoint:
         guarded = jax.checkpoint(guarded)
@@ -442,16 +164,20 @@ def _run(st: _Static, init_trajectory: bool, dyn: _Dyn):
     zero = jnp.zeros((), dtype)
     # anchored: every carry starts with the batch/tangent structure it ends with (see _tree.anchor)
     s0 = jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, dyn))
-    status0, acc0 = _tree.anchored_zeros((jnp.zeros((), jnp.int32), _Acc(*(zero for _ in _Acc._fields))), dyn)
-    (_, status, acc), kept = jax.lax.scan(segment, (s0, status0, acc0), jnp.arange(n_steps // S + 1))
-    metrics = _metrics(acc, status, st.law)
+    status0, t0, acc0 = _tree.anchored_zeros((jnp.zeros((), jnp.int32), zero, _Acc(*(zero for _ in _Acc._fields))),
+                                             dyn)
+    (_, status, t_end, acc), kept = jax.lax.scan(segment, (s0, status0, t0, acc0), jnp.arange(n_steps // S + 1))
+    metrics = _metrics(acc, status, st.law, t_end, jnp.round(t_end / st.dt).astype(jnp.int32))
     return metrics, (kept if st.keep else None)
 
 
 def _solution(st: _Static, dyn: _Dyn, metrics: CaseMetrics, kept: dict) -> Solution:
     """Solution from a run's output; fields not kept are None.  t and V4_bound are per saved time."""
-    n_save = st.n_control // st.save_every
-    t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
+    if st.solver.adaptive and st.n_sub == 0:
+        t = jnp.asarray(st.save_ts, dyn.x0.dtype)
+    else:
+        n_save = st.n_control // st.save_every
+        t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
     bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t)
     fields = {f: kept.get(f) for f in _Record._fields}
     return Solution(t=t, V4_bound=bound, status=metrics.status, metrics=metrics, **fields)
@@ -494,14 +220,45 @@ def _is_traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(tree))
 
 
+def _save_grid(t_final: float, update: float | None, n_control: int, save_every, save_dt, ts):
+    """(save_every, save_ts) from the saving options; update is the control/step period (None: adaptive continuous)."""
+    given = [name for name, value in (("save_every", save_every), ("save_dt", save_dt), ("ts", ts)) if value is not None]
+    if len(given) > 1:
+        raise ValueError(f"give at most one of save_every, save_dt and ts, got {given}")
+    if update is None:  # adaptive, continuous-time control: any times in [0, t_final]
+        if save_every is not None:
+            raise ValueError("save_every counts fixed steps or control updates; an adaptive continuous-time run "
+                             "saves at times: pass save_dt [s] or ts")
+        if ts is None:
+            n = 1000 if save_dt is None else _steps("t_final", t_final, _concrete_float("save_dt", save_dt))
+            ts = np.linspace(0.0, t_final, n + 1)
+        ts = np.asarray(ts, dtype=float)
+        if ts.ndim != 1 or ts.size < 1 or np.any(np.diff(ts) < 0) or ts[0] < 0 or ts[-1] > t_final * (1 + 1e-12):
+            raise ValueError(f"ts must be a non-empty sorted 1-D array of times in [0, t_final = {t_final:g}]")
+        return 1, tuple(float(t) for t in ts)
+    if ts is not None:
+        raise ValueError("ts (arbitrary save times) needs an adaptive solver with continuous-time control; "
+                         "use save_dt or save_every")
+    if save_dt is not None:
+        save_every = _steps("save_dt", _concrete_float("save_dt", save_dt), update)
+    save_every = 1 if save_every is None else save_every
+    if not isinstance(save_every, int) or save_every < 1 or n_control % save_every:
+        raise ValueError(f"save_every must be a positive int dividing the {n_control} control updates, got "
+                         f"{save_every!r}")
+    return save_every, ()
+
+
 def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
-             ref: Callable, *, t_final: float, dt: float, theta_hat0: Array,
+             ref: Callable, *, t_final: float, theta_hat0: Array, solver=DEFAULT_SOLVER,
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+             max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
              disturbance: Callable | None = None, x0: Array | None = None,
              controller: str | ARCConfig = "arc", valve: str = "reduced",
-             plant_friction: str = "coulomb", u_max: Array | None = None,
+             plant_friction: str = "stribeck", u_max: Array | None = None,
              control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True,
-             save_every: int = 1, divergence_threshold: Array = 1.0,
+             save_every: int | None = None, save_dt: float | None = None, ts: Array | None = None,
+             divergence_threshold: Array = 1.0,
              beta_drift: Array | None = None, t_settle: Array | None = None,
              u_limit: Array | None = None, check_dt: bool = True, stages: str = "scan"):
     """Validate the inputs of :func:`simulate`; return (static config, init flag, traced inputs)."""
@@ -519,22 +276,38 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         raise ValueError("plant and model must be PlantParams")
     if valve not in ("reduced", "full"):
         raise ValueError(f"valve must be 'reduced' or 'full', got {valve!r}")
-    if plant_friction not in ("coulomb", "tanh"):
-        raise ValueError(f"plant_friction must be 'coulomb' or 'tanh', got {plant_friction!r}")
+    if plant_friction not in FRICTION_MODELS:
+        raise ValueError(f"plant_friction must be one of {FRICTION_MODELS}, got {plant_friction!r}")
     if not callable(ref):
         raise ValueError("ref must be callable t -> (5,)")
-    dt = _concrete_float("dt", dt)
     t_final = _concrete_float("t_final", t_final)
-    if control_dt is None:
-        n_sub, n_control = 0, _steps("t_final", t_final, dt)
-    else:
+    if control_dt is not None:
         control_dt = _concrete_float("control_dt", control_dt)
-        n_sub = _steps("control_dt", control_dt, dt)
-        n_control = _steps("t_final", t_final, control_dt)
-    if stages not in STAGES:
-        raise ValueError(f"stages must be one of {STAGES}, got {stages!r}")
-    if not isinstance(save_every, int) or save_every < 1 or n_control % save_every:
-        raise ValueError(f"save_every must be a positive int dividing the {n_control} control updates, got {save_every!r}")
+    numerics = resolve_solver(solver, rtol=rtol, atol=atol, dt=None if dt is None else _concrete_float("dt", dt),
+                              max_steps=max_steps, t_final=t_final, stages=stages, adjoint=adjoint,
+                              control_dt=control_dt)
+    if numerics.adaptive:
+        if plant_friction == "coulomb":
+            raise ValueError("plant_friction='coulomb' (Fc sgn v) is discontinuous at every velocity reversal, "
+                             "where an error-controlled solver chatters: use solver='rk4' for it, or the smooth "
+                             "'stribeck' law")
+        if noise_std is not None and control_dt is None:
+            raise ValueError("measurement noise is drawn at control instants: with an adaptive solver it needs "
+                             "sampled-data control (control_dt)")
+        if control_dt is None:
+            step, n_sub, n_control = t_final, 0, 1
+        else:
+            step, n_sub, n_control = control_dt, 1, _steps("t_final", t_final, control_dt)
+        save_every, save_ts = _save_grid(t_final, None if control_dt is None else control_dt, n_control,
+                                         save_every, save_dt, ts)
+    else:
+        step = numerics.dt
+        if control_dt is None:
+            n_sub, n_control = 0, _steps("t_final", t_final, step)
+        else:
+            n_sub = _steps("control_dt", control_dt, step)
+            n_control = _steps("t_final", t_final, control_dt)
+        save_every, save_ts = _save_grid(t_final, step * max(n_sub, 1), n_control, save_every, save_dt, ts)
 
     dtype = jnp.result_type(float)
     nx = 6 if valve == "full" else 4
@@ -557,20 +330,23 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
     dist_dyn, dist_static = (None, None) if disturbance is None else _tree.partition(disturbance)
     if disturbance is not None and not callable(disturbance):
         raise ValueError("disturbance must be callable d(t, x) -> m/s^2")
+    settle = concrete(t_settle)
+    if settle is not None and not (0.0 <= float(np.max(settle)) and float(np.max(settle)) < t_final):
+        raise ValueError(f"t_settle must lie in [0, t_final = {t_final:g}), got {t_settle!r}")
 
     t_settle = 0.5 * t_final if t_settle is None else t_settle
     if u_limit is None:
         u_limit = np.inf if u_max is None else u_max
-    st = _Static("pid" if is_pid else "arc", valve, plant_friction, dt, n_control, n_sub, save_every,
-                 u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
-                 keep=_Record._fields, stages=stages)
+    st = _Static("pid" if is_pid else "arc", valve, plant_friction, numerics, t_final, step, n_control, n_sub,
+                 save_every, u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
+                 keep=_Record._fields, save_ts=save_ts)
     dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
                theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
                noise_std if noisy else None, noise_key if noisy else None,
                jnp.asarray(divergence_threshold, dtype),
                jnp.asarray(0.0 if beta_drift is None else beta_drift, dtype),
                jnp.asarray(t_settle, dtype), jnp.asarray(u_limit, dtype))
-    if check_dt and not _is_traced(dyn):
+    if check_dt and not numerics.adaptive and not _is_traced(dyn):
         _check_rk4_stability(st, bool(init_trajectory), dyn)
     return st, bool(init_trajectory), dyn
 
@@ -609,7 +385,16 @@ def _check_rk4_stability(st: _Static, init_trajectory: bool, dyn: _Dyn) -> None:
 
 
 def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
-             ref: Callable, *, t_final: float, dt: float, theta_hat0: Array, **options) -> Solution:
+             ref: Callable, *, t_final: float, theta_hat0: Array, solver=DEFAULT_SOLVER,
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+             max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
+             disturbance: Callable | None = None, x0: Array | None = None,
+             controller: str | ARCConfig = "arc", valve: str = "reduced", plant_friction: str = "stribeck",
+             u_max: Array | None = None, control_dt: float | None = None, noise_std: Array | None = None,
+             noise_key: Array | None = None, init_trajectory: bool = True, save_every: int | None = None,
+             save_dt: float | None = None, ts: Array | None = None, divergence_threshold: Array = 1.0,
+             beta_drift: Array | None = None, t_settle: Array | None = None, u_limit: Array | None = None,
+             check_dt: bool = True, stages: str = "scan") -> Solution:
     """Simulate the closed loop from t = 0 to t_final.
 
     Args:
@@ -617,9 +402,25 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       g: :class:`ARCGains` for the ARC family, :class:`PIDGains` for "pid".
       b: uncertainty :class:`Bounds` (unused by PID; may be None there).
       ref: reference, a callable pytree t -> (5,) (see :mod:`ehs_jax.references`).
-      t_final, dt: horizon and RK4 step [s]; concrete numbers, t_final/dt integer.
+      t_final: horizon [s], a concrete number.
       theta_hat0: (3,) initial estimates of (1/m, d_n, 4 beta_e/Vt).
-    Keyword options:
+    Numerics (static; see :mod:`ehs_jax.solvers`):
+      solver: "tsit5" (default), "dopri5", "dopri8", "kvaerno5" (stiff), a
+        diffrax adaptive solver instance, or "rk4" (fixed step dt, the first
+        version's engine: its results reproduce to round-off).
+      rtol, atol: tolerances of the adaptive solvers; atol is in units of
+        each state component's typical magnitude (:data:`ehs_jax.adaptive.STATE_SCALES`).
+      dt: adaptive solvers: the initial step [s] (default: diffrax's
+        estimate); "rk4": the fixed step, t_final/dt an integer.
+      max_steps: the adaptive solvers' step budget (accepted + rejected);
+        a run that uses it up stops with :attr:`Status.MAX_STEPS`.
+      adjoint: how gradients pass through an adaptive solve: "reverse"
+        (``jax.grad``, checkpointed; default) or "forward" (``jax.jvp``, ``jacfwd``).
+      stages: RK4's stage layout, "scan" (default; shortest compile) or
+        "unrolled" (~1.5x faster per step, ~2x compile time).
+      check_dt: "rk4" with concrete inputs: refuse a dt for which RK4 is
+        unstable on a stable linear mode of the closed loop at t = 0.
+    The loop:
       disturbance: d(t, x) -> m/s^2 added to the load acceleration (x the true
         plant state); a pytree (e.g. :class:`SinusoidalDisturbance`) stays
         traceable, a plain function is static (reuse the object to avoid recompiles).
@@ -628,35 +429,43 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         "pid", or an :class:`ARCConfig`.
       valve: "reduced" (first-order valve (5), the design model) or "full"
         (third-order valve (4) as unmodeled dynamics).
-      plant_friction: "coulomb" (Fc sgn v, default) or "tanh" (smooth).
+      plant_friction: "stribeck" (default), "tanh", or "coulomb" (Fc sgn v,
+        "rk4" only; see :func:`ehs_jax.friction`).
       u_max: valve current limit [A]; None = no saturation.
-      control_dt: None for continuous-time control (the law is evaluated at
-        every RK4 stage); else the sampling period of a ZOH digital
-        controller, a multiple of dt: the plant takes control_dt/dt RK4
-        sub-steps per sample, xi and theta_hat are updated by forward Euler
-        and the trajectory filter by its exact transition matrix.
+      control_dt: None for continuous-time control (the law is evaluated
+        inside the solver, at every stage); else the sampling period of a
+        ZOH digital controller: between instants the plant is integrated
+        with u held (adaptive: one error-controlled solve per interval;
+        "rk4": control_dt/dt sub-steps), xi and theta_hat are updated by
+        forward Euler and the trajectory filter by its exact transition matrix.
       noise_std: (4,) std of additive measurement noise on (x_L, v, P_L, x_v),
-        drawn once per control update (per step when continuous); needs noise_key.
+        drawn once per control update ("rk4" continuous: per step); needs noise_key.
       init_trajectory: trajectory initialization (53), so that V4(0) = 0
         (default True); False starts the filter at x_Ld.  PID tracks x_Ld.
-      save_every: save one point every this many control updates (default 1).
       divergence_threshold: |x_L - x_Ld| [m] beyond which a run is flagged
-        DIVERGED (default 1.0).
+        DIVERGED and stopped (default 1.0).
       beta_drift: relative drift rate of the true beta_e [1/s] (oil
         temperature): beta_e(t) = beta_e (1 + beta_drift t); default none.
       t_settle: start of the e metrics in ``Solution.metrics`` [s] (default t_final / 2).
       u_limit: current counted by ``metrics.sat_frac`` [A] (default u_max, else none).
-      check_dt: with concrete inputs, refuse a dt for which RK4 is unstable on
-        a stable linear mode of the closed loop at t = 0 (default True).
-      stages: "scan" (default; shortest compile) or "unrolled" (RK4 stages
-        fused by XLA: ~1.5x faster per step, ~2x compile time); same values
-        to round-off (see :func:`ehs_jax.rk4_step`).
+    Saving (at most one of):
+      ts: the save times [s] (adaptive, continuous-time control only).
+      save_dt: the spacing of saved points [s]; "rk4" and sampled-data runs:
+        a multiple of their update period.
+      save_every: save every this many control updates ("rk4" and sampled-data runs).
+      Default: 1001 points (adaptive continuous), every update otherwise.
     Returns:
-      :class:`Solution`; arrays have n = n_updates / save_every + 1 points.
+      :class:`Solution` at the saved times, with metrics over the whole run.
     Raises:
       ValueError: for bad configuration (checked on concrete values only).
     """
-    st, init, dyn = _prepare(plant, model, g, b, ref, t_final=t_final, dt=dt, theta_hat0=theta_hat0, **options)
+    st, init, dyn = _prepare(
+        plant, model, g, b, ref, t_final=t_final, theta_hat0=theta_hat0, solver=solver, rtol=rtol, atol=atol,
+        dt=dt, max_steps=max_steps, adjoint=adjoint, disturbance=disturbance, x0=x0, controller=controller,
+        valve=valve, plant_friction=plant_friction, u_max=u_max, control_dt=control_dt, noise_std=noise_std,
+        noise_key=noise_key, init_trajectory=init_trajectory, save_every=save_every, save_dt=save_dt, ts=ts,
+        divergence_threshold=divergence_threshold, beta_drift=beta_drift, t_settle=t_settle, u_limit=u_limit,
+        check_dt=check_dt, stages=stages)
     return _simulate_jit(st, init, dyn)
 
 
@@ -675,16 +484,18 @@ class ClosedLoopODE(NamedTuple):
 
 
 def closed_loop_ode(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
-                    ref: Callable, *, theta_hat0: Array, **options) -> ClosedLoopODE:
-    """The same closed loop that :func:`simulate` integrates, continuous-time control.
+                    ref: Callable, *, theta_hat0: Array, disturbance: Callable | None = None,
+                    x0: Array | None = None, controller: str | ARCConfig = "arc", valve: str = "reduced",
+                    plant_friction: str = "stribeck", u_max: Array | None = None, init_trajectory: bool = True,
+                    beta_drift: Array | None = None) -> ClosedLoopODE:
+    """The same closed loop that :func:`simulate` integrates, with continuous-time control.
 
-    Takes simulate's options except the horizon, sampling and saving ones.
+    The options are :func:`simulate`'s of the same names.
     """
-    for name in ("control_dt", "save_every", "t_final", "dt"):
-        if name in options:
-            raise ValueError(f"closed_loop_ode does not take {name!r}")
-    st, init, dyn = _prepare(plant, model, g, b, ref, t_final=1.0, dt=1.0, theta_hat0=theta_hat0,
-                             check_dt=False, **options)
+    st, init, dyn = _prepare(plant, model, g, b, ref, t_final=1.0, theta_hat0=theta_hat0, solver="rk4", dt=1.0,
+                             disturbance=disturbance, x0=x0, controller=controller, valve=valve,
+                             plant_friction=plant_friction, u_max=u_max, init_trajectory=init_trajectory,
+                             beta_drift=beta_drift, check_dt=False)
     loop, s0 = _bind(st, dyn, init)
     y0, unravel = ravel_pytree(s0)
 

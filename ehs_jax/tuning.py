@@ -41,7 +41,8 @@ from .cases import Cases, sample_cases
 from .devices import case_sharding
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
-from .simulate import CaseMetrics, _with_fields
+from .loop import _with_fields
+from .solution import CaseMetrics
 
 __all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "REVERSE_FROM_CASES", "LossProgram",
            "loss_program", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",

@@ -52,7 +52,7 @@ class SearchBox(NamedTuple):
 def _default_box(setup: Benchmark) -> SearchBox:
     b, p = setup.bounds, setup.model
     # keep |d~| + friction mismatch <= delta_d over the whole box (m >= 1/theta1max)
-    a_max = float(b.delta_d) - float(p.Fc) * float(b.theta_max[0])
+    a_max = float(b.delta_d) - float(p.friction_bound) * float(b.theta_max[0])
     if a_max <= 0:
         raise ValueError("delta_d leaves no room for a disturbance tone beyond the friction mismatch")
     return SearchBox(jnp.asarray(b.theta_min), jnp.asarray(b.theta_max), a_max)

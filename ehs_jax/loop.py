@@ -1,0 +1,257 @@
+"""The closed loop bound to one configuration: state, static and traced inputs, the equations.
+
+:class:`_Loop` assembles the true plant, the controller, the reference and
+its initialization filter into the right-hand side that every engine
+integrates (:meth:`_Loop.rhs` for continuous-time control, the plant with a
+held input for sampled-data control), and the fixed-step RK4 update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import _tree
+from .arc import _MIN_DROP_FRACTION, ARCConfig, arc_control
+from .integrators import rk4_step
+from .params import ARCGains, Bounds, PIDGains, PlantParams
+from .pid import pid_control
+from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
+from .solvers import Adaptive, FixedStep
+from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
+
+Array = Any
+
+
+class LoopState(NamedTuple):
+    """Integrated closed-loop state."""
+
+    x: Array          # (nx,) plant state, nx = 4 (reduced valve) or 6 (full valve)
+    xi: Array         # () integral of the tracking error seen by the controller [m s]
+    theta_hat: Array  # (3,) parameter estimates
+    ed: Array         # (4,) planning error x1d - x_Ld and derivatives (trajectory filter)
+
+
+class _Record(NamedTuple):
+    x: Array
+    u: Array
+    e: Array
+    e1: Array
+    x_ref: Array
+    V4: Array
+    theta_hat: Array
+    z: Array
+    u_a: Array
+    u_s: Array
+
+
+@dataclass(frozen=True)
+class _Static:
+    law: str              # "arc" | "pid"
+    valve: str            # "reduced" | "full"
+    plant_friction: str   # ehs_jax.plant.FRICTION_MODELS
+    solver: Adaptive | FixedStep  # the integration engine (ehs_jax.solvers)
+    t_final: float        # horizon [s]
+    dt: float             # RK4: the plant step; adaptive: the control period (sampled) or t_final
+    n_control: int        # control updates (continuous RK4: = plant steps; adaptive continuous: 1)
+    n_sub: int            # plant steps per control update (adaptive sampled: 1); 0 = continuous-time control
+    save_every: int       # control updates per saved point (RK4 and sampled-data runs)
+    saturate: bool
+    noisy: bool
+    ref: _tree.Static
+    dist: _tree.Static | None
+    drift: bool = False      # beta_e drifts linearly in time
+    keep: tuple = ()         # record fields returned as trajectories (() = metrics only)
+    checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
+    partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
+    save_ts: tuple = ()       # saved times of an adaptive continuous-control run [s]
+
+    @property
+    def stages(self) -> str:
+        return self.solver.stages if isinstance(self.solver, FixedStep) else "scan"
+
+
+class _Dyn(NamedTuple):
+    plant: PlantParams
+    model: PlantParams
+    gains: ARCGains | PIDGains
+    bounds: Bounds | None
+    config: ARCConfig | None
+    ref: list
+    dist: list | None
+    theta_hat0: Array
+    x0: Array
+    u_max: Array | None
+    noise_std: Array | None
+    noise_key: Array | None
+    e_max: Array
+    beta_drift: Array  # relative drift rate of beta_e [1/s]
+    t_settle: Array    # start of the e metrics [s]
+    u_limit: Array     # current counted by sat_frac [A]
+
+
+class _Loop(NamedTuple):
+    """The closed loop's pieces, bound to one configuration."""
+
+    st: _Static
+    dyn: _Dyn
+    ref: Callable
+    dist: Callable | None
+    transition: Array  # (4, 4) exact ZOH transition of the trajectory filter over control_dt
+
+    @property
+    def sampled(self) -> bool:
+        return self.st.n_sub > 0
+
+    @property
+    def control_dt(self) -> float:
+        return self.st.dt * max(self.st.n_sub, 1)
+
+    def r(self, t, ed):
+        ref_t = self.ref(t)
+        if self.st.law == "pid":
+            return ref_t
+        return reference_with_filter(ref_t, ed, self.dyn.gains.filter_pole)
+
+    def ed_dot(self, ed):
+        if self.st.law == "pid":
+            return jnp.zeros_like(ed)
+        return filter_derivative(ed, self.dyn.gains.filter_pole)
+
+    def noise(self, k):
+        if not self.st.noisy:
+            return 0.0
+        key = jax.random.fold_in(self.dyn.noise_key, k)
+        return self.dyn.noise_std * jax.random.normal(key, (4,), dtype=self.dyn.x0.dtype)
+
+    def control(self, meas, xi, theta_hat, r):
+        """(u applied, theta_hat_dot, (V4, z, u_a, u_s))."""
+        d = self.dyn
+        if self.st.law == "pid":
+            u = pid_control(meas, xi, r, d.gains)
+            nan = jnp.full_like(u, jnp.nan)
+            out = (jnp.zeros_like(theta_hat), (nan, jnp.stack([nan, nan, nan]), nan, nan))
+        else:
+            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config,
+                                       self.st.partials)
+            out = (thd, (diag["V4"], jnp.stack([diag["z2"], diag["z3"], diag["z4"]]), diag["u_a"], diag["u_s"]))
+        if self.st.saturate:
+            u = jnp.clip(u, -d.u_max, d.u_max)
+        return (u,) + out
+
+    # With the reduced valve the loop integrates Q_L in place of x_v.  The ARC
+    # law's u jumps where x_v changes sign (g3 does), so x_v' is discontinuous
+    # there, but Q_L' = dQ_L/dx3 x3' + g3 x_v' is continuous: in these
+    # coordinates RK4 keeps its order across valve reversals.
+    def to_physical(self, xs):
+        """Integrated plant coordinates -> (x_L, v, P_L, x_v[, x_v', x_v''])."""
+        if self.st.valve == "full":
+            return xs
+        p = self.dyn.plant
+        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(Q_L) = sgn(x_v)
+        return xs.at[3].set(xs[3] / g3)
+
+    def from_physical(self, x):
+        if self.st.valve == "full":
+            return x
+        return x.at[3].set(load_flow(x[2], x[3], self.dyn.plant))
+
+    def plant_at(self, t) -> PlantParams:
+        """The true plant at time t: beta_e(t) = beta_e (1 + beta_drift t) when drifting."""
+        p = self.dyn.plant
+        if not self.st.drift:
+            return p
+        return _with_fields(p, beta_e=p.beta_e * (1.0 + self.dyn.beta_drift * t))
+
+    def plant_rhs(self, t, xs, u):
+        """d/dt of the integrated plant coordinates."""
+        x = self.to_physical(xs)
+        d = 0.0 if self.dist is None else self.dist(t, x)
+        p = self.plant_at(t)
+        if self.st.valve == "full":
+            return plant_rhs_full(x, u, p, d, self.st.plant_friction)
+        dx = plant_rhs(x, u, p, d, self.st.plant_friction)
+        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, p), (x[2], x[3]), (dx[2], dx[3]))
+        return dx.at[3].set(dQ)
+
+    def rhs(self, t, s: LoopState, noise=0.0):
+        """Continuous-time closed loop: (dS/dt, record at (t, s))."""
+        r = self.r(t, s.ed)
+        meas = self.to_physical(s.x)[:4] + noise
+        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
+        ds = LoopState(self.plant_rhs(t, s.x, u), meas[0] - r[0], thd, self.ed_dot(s.ed))
+        return ds, self.record(t, s, r, u, law)
+
+    def record(self, t, s, r, u, law):
+        x_ref = self.ref(t)[0]
+        V4, z, u_a, u_s = law
+        x = self.to_physical(s.x)
+        return _Record(x, u, x[0] - x_ref, x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
+
+    def step(self, s: LoopState, k):
+        """One control update k -> k+1: (next state, record at step start)."""
+        t = jnp.asarray(k, self.dyn.x0.dtype) * self.control_dt
+        if not self.sampled:
+            return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True,
+                            stages=self.st.stages)
+        r = self.r(t, s.ed)
+        meas = self.to_physical(s.x)[:4] + self.noise(k)
+        u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
+
+        def substep(x, j):
+            tj = t + jnp.asarray(j, t.dtype) * self.st.dt
+            return rk4_step(lambda tt, xx: self.plant_rhs(tt, xx, u), tj, x, self.st.dt, stages=self.st.stages), None
+
+        x_next, _ = jax.lax.scan(substep, s.x, jnp.arange(self.st.n_sub))
+        Ts = self.control_dt
+        ed_next = self.transition @ s.ed
+        s_next = LoopState(x_next, s.xi + Ts * (meas[0] - r[0]), s.theta_hat + Ts * thd, ed_next)
+        return s_next, self.record(t, s, r, u, law)
+
+
+def _make_loop(st: _Static, dyn: _Dyn) -> _Loop:
+    """The closed loop for one configuration."""
+    ref = _tree.combine(dyn.ref, st.ref)
+    dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
+    loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=dyn.x0.dtype))
+    if st.law != "pid" and loop.sampled:  # loop-invariant: computed once here, not per control update
+        loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(dyn.gains.filter_pole) * loop.control_dt))
+    return loop
+
+
+def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopState]:
+    """The closed loop for one configuration, and its initial state."""
+    loop = _make_loop(st, dyn)
+    x0 = dyn.x0
+    if st.law != "pid" and init_trajectory:
+        ed0 = initial_planning_error(x0[:4], dyn.theta_hat0, loop.ref(jnp.zeros((), x0.dtype)), dyn.model,
+                                     dyn.bounds)
+    else:
+        ed0 = jnp.zeros(4, x0.dtype)
+    return loop, LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
+
+
+def flatten_state(s: LoopState) -> Array:
+    """The raveled loop state (nx + 8,): x, xi, theta_hat, e_d (the order of ``ravel_pytree``)."""
+    return jnp.concatenate([s.x, s.xi[None], s.theta_hat, s.ed])
+
+
+def unflatten_state(y: Array, nx: int) -> LoopState:
+    """:class:`LoopState` from the first nx + 8 entries of y."""
+    return LoopState(y[:nx], y[nx], y[nx + 1:nx + 4], y[nx + 4:nx + 8])
+
+
+def _with_fields(obj, **changes):
+    """A copy of a parameter pytree with some leaves replaced, without re-validation (traced values)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(obj)
+    new = [changes.get(path[0].name, leaf) for path, leaf in leaves]
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+
+def _finite(tree) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(tree)]))
+
+

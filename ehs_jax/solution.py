@@ -1,0 +1,134 @@
+"""What a simulation returns: per-case status bits, scalar metrics and saved trajectories."""
+
+from __future__ import annotations
+
+import enum
+from typing import Any, NamedTuple
+
+__all__ = ["Status", "CaseMetrics", "Solution", "diverged", "failed"]
+
+Array = Any
+
+
+class Status(enum.IntFlag):
+    """Per-case outcome bits of a simulation (``Solution.status``, ``CaseMetrics.status``)."""
+
+    OK = 0
+    DIVERGED = 1
+    """|x_L - x_Ld| exceeded ``divergence_threshold`` (or, with the fixed-step
+    engine, a state became non-finite): the closed loop left the reference.
+    The run stops there and its metrics describe it up to then."""
+    PRESSURE_LIMIT = 2
+    """|P_L| reached P_s at some accepted step (the valve flow model (3) breaks down there)."""
+    MAX_STEPS = 4
+    """The adaptive solver used up its step budget (``max_steps``) before
+    t_final: the run is cut short by the integrator, not by the closed loop.
+    Its metrics describe it up to where it got (``CaseMetrics.t_end``)."""
+    STEP_FAILED = 8
+    """The adaptive solver stopped for another reason (an implicit solver's
+    Newton iteration did not converge): also the integrator's, not the loop's."""
+
+
+_FAILED = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
+
+
+def diverged(status: Array) -> Array:
+    """Bool per case of int32 :class:`Status` bits (NumPy or JAX): the closed loop diverged."""
+    return (status & int(Status.DIVERGED)) != 0
+
+
+def failed(status: Array) -> Array:
+    """Bool per case: the run did not reach t_final (DIVERGED, MAX_STEPS or STEP_FAILED)."""
+    return (status & _FAILED) != 0
+
+
+class CaseMetrics(NamedTuple):
+    """Scalar summaries of one run.
+
+    What they sample depends on the engine.  The adaptive solvers integrate
+    the RMS-type metrics exactly, as quadrature states of the ODE (t_settle a
+    step boundary), and take the maxima over the accepted steps' end points;
+    with sampled-data control the current and V4 are those of the control
+    instants (u is held between them).  The fixed-step RK4 engine takes both
+    over its step points (a Riemann sum of the samples at every step and at
+    t_final), as in its first version.
+
+    rms_e, max_e: RMS and max of |e| = |x_L - x_Ld| over t >= t_settle [m].
+    final_e: |e| at the end of the run [m].  max_u: max |u| applied [A].
+    rms_u: RMS of u over the run [A] (control effort).
+    sat_frac: fraction of the run (adaptive: of the time; RK4: of the control
+      updates) with |u| >= u_limit.
+    u_excess: RMS over the run of max(|u| - u_limit, 0) [A]: a differentiable
+      measure of how far u leaves the valve's range (tuning penalizes it).
+    max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
+      theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
+    max_pressure: max over the run of |P_L| / P_s of the true plant: the
+      actuator's force headroom.  Near 1 the valve's flow gain sqrt(P_s - |P_L|)
+      vanishes, the law's inversion of it asks for ever more current and the
+      loop stiffens.
+    n_steps, n_rejected: accepted and rejected integrator steps (int32; RK4:
+      its fixed steps and 0).
+    t_end: the time the run reached [s] (t_final unless it failed).
+    status: int32 :class:`Status` bits.  Metrics of a failed run (DIVERGED,
+      MAX_STEPS, STEP_FAILED) describe it up to t_end only.
+    """
+
+    rms_e: Array
+    max_e: Array
+    final_e: Array
+    max_u: Array
+    rms_u: Array
+    sat_frac: Array
+    u_excess: Array
+    max_V4_ratio: Array
+    max_pressure: Array
+    n_steps: Array
+    n_rejected: Array
+    t_end: Array
+    status: Array
+
+    @property
+    def diverged(self) -> Array:
+        """Bool per case: the closed loop diverged (:attr:`Status.DIVERGED`)."""
+        return diverged(self.status)
+
+    @property
+    def failed(self) -> Array:
+        """Bool per case: the run did not reach t_final (diverged, or stopped by the integrator)."""
+        return failed(self.status)
+
+
+class Solution(NamedTuple):
+    """Result of :func:`~ehs_jax.simulate`; arrays over the n saved times (leading axis).
+
+    t (n,) [s]; x (n, nx) true plant state; u (n,) applied current [A];
+    e (n,) = x_L - x_Ld [m]; e1 (n,) = x_L - x1d [m] (x1d: filter output);
+    x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
+    state; V4_bound (n,) Theorem 1 A bound; theta_hat (n, 3); z (n, 3) =
+    (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
+    int32 :class:`Status` bits; metrics :class:`CaseMetrics` (over the
+    whole run, not only the saved points).  V4, V4_bound, z, u_a, u_s are
+    NaN for PID.  Control-side values (u, V4, z) at time t are those
+    computed from the state at t (sampled-data control: at the last instant).
+    Times after a failed run's t_end hold its last state.
+    """
+
+    t: Array
+    x: Array
+    u: Array
+    e: Array
+    e1: Array
+    x_ref: Array
+    V4: Array
+    V4_bound: Array
+    theta_hat: Array
+    z: Array
+    u_a: Array
+    u_s: Array
+    status: Array
+    metrics: CaseMetrics
+
+    @property
+    def ok(self) -> Array:
+        """True where the run neither failed nor hit the pressure limit."""
+        return self.status == Status.OK
