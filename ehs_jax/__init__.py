@@ -14,11 +14,13 @@ from .integrators import STAGES, rk4_stability, rk4_step
 from .metrics import rms
 from .params import ARCGains, Bounds, PIDGains, PlantParams, default_bounds, replace, theta_from_plant
 from .pid import pid_control
-from .plant import friction, load_flow, load_flow_gain, plant_rhs, plant_rhs_full
+from .plant import FRICTION_MODELS, friction, load_flow, load_flow_gain, plant_rhs, plant_rhs_full
 from .precision import enable_x64, x64_enabled
 from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
 from .simulate import CONTROLLERS, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
+from .solvers import ADJOINTS, DEFAULT_ATOL, DEFAULT_DT0, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, SOLVERS, Adaptive, FixedStep, resolve_solver
+from .adaptive import STATE_SCALES
 from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
 from .plots import plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
 from .tuning import (ARC_TUNABLE, GRADIENT_MODES, REVERSE_FROM_CASES, BackOff, LossProgram, loss_program, back_off, select_validated, PID_TUNABLE, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
@@ -40,7 +42,9 @@ __all__ = [
     "rms",
     "ARCGains", "Bounds", "PIDGains", "PlantParams", "default_bounds", "replace", "theta_from_plant",
     "pid_control",
-    "friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full",
+    "FRICTION_MODELS", "friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full",
+    "ADJOINTS", "DEFAULT_ATOL", "DEFAULT_DT0", "DEFAULT_MAX_STEPS", "DEFAULT_RTOL", "DEFAULT_SOLVER", "SOLVERS", "Adaptive", "FixedStep",
+    "resolve_solver", "STATE_SCALES",
     "enable_x64", "x64_enabled",
     "smooth_projection",
     "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",

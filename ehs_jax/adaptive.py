@@ -203,8 +203,21 @@ def _scales(loop, s0) -> Array:
 
 
 def _norm(n: int):
-    # the RMS of the scaled error over the loop state; the quadrature channels carry no error control
-    return lambda err: jnp.sqrt(jnp.mean(err[:n] ** 2))
+    """The RMS of the scaled error over the loop state (the quadrature channels carry no error control).
+
+    A non-finite error (a trial step that blew up) counts as infinite, which
+    diffrax rejects with its smallest step factor; a NaN would poison the
+    next step size instead.  The norm's derivative is finite everywhere
+    (zero and non-finite errors included): diffrax's initial-step estimate
+    differentiates it with a zero cotangent, and 0 * inf would be NaN.
+    """
+    def norm(err):
+        state = err[:n]
+        finite = jnp.all(jnp.isfinite(state))
+        mean_sq = jnp.mean(jnp.where(finite, state, 0.0) ** 2)
+        return jnp.where(finite, _safe_sqrt(mean_sq), jnp.inf)
+
+    return norm
 
 
 def _controller(num, loop, atol: Array, n: int):
@@ -298,7 +311,8 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     y0 = jnp.concatenate([flat0, jnp.zeros(_NQ, dtype)])
     ts = jnp.asarray(save_ts, dtype) if keep else None
     # the current's peaks are refined (the valve's limit is checked against them)
-    sol = dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(num.solver(), monitor, refine=1), jnp.zeros((), dtype),
+    solver = _Monitored(num.solver(), monitor, refine=1)
+    sol = dfx.diffeqsolve(dfx.ODETerm(vf), solver, jnp.zeros((), dtype),
                           t_final, num.dt0, y0, args=dyn, saveat=dfx.SaveAt(ts=ts, t1=True, solver_state=True),
                           stepsize_controller=_controller(num, loop, atol, n), adjoint=num.adjoint_object(),
                           event=dfx.Event(diverging), max_steps=num.max_steps, throw=False)
@@ -345,7 +359,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     budget = max(num.max_steps // n_control, 1)
     atol = num.atol * jnp.concatenate([_scales(loop, s0)[:nx], jnp.ones(1, dtype)])
     solver, adjoint = num.solver(), num.adjoint_object()
-    dt0 = Ts if num.dt0 is None else min(num.dt0, Ts)
+    dt0 = min(num.dt0, Ts)
     failed_bits = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
 
     def plant_solve(t0, x0, u):

@@ -30,7 +30,9 @@ from . import _tree
 from ._progress import progress_bar
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
-from .simulate import CaseMetrics, Solution, Status, _Dyn, _prepare, _Record, _run, _solution, _Static, resolve_controller
+from .loop import _Dyn, _Record, _Static
+from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
+from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep
 
 __all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS"]
 
@@ -47,7 +49,7 @@ class Scenario(NamedTuple):
     """How the true loop departs from the design model; static configuration.
 
     valve: "reduced" (5) or "full" (4, unmodeled third-order dynamics).
-    plant_friction: "coulomb" or "tanh".
+    plant_friction: "stribeck" (default), "tanh", or "coulomb" (solver "rk4" only).
     u_max: valve current saturation [A], or None.
     control_dt: ZOH sampling period [s] of a digital controller, or None (continuous).
     position_noise, pressure_noise: RMS measurement noise on x_L [m] and P_L [Pa].
@@ -55,7 +57,7 @@ class Scenario(NamedTuple):
 
     name: str = "matched"
     valve: str = "reduced"
-    plant_friction: str = "coulomb"
+    plant_friction: str = "stribeck"
     u_max: float | None = None
     control_dt: float | None = None
     position_noise: float = 0.0
@@ -71,10 +73,11 @@ class Scenario(NamedTuple):
 
 
 MATCHED = Scenario()
-"""The paper's assumptions: reduced valve, continuous control, bounded d~."""
-REALISTIC = Scenario("realistic", valve="full", plant_friction="coulomb", u_max=0.03, control_dt=5e-4,
+"""The paper's assumptions: reduced valve, continuous control, bounded d~
+(the true plant's Stribeck friction within delta_d of the controller's model)."""
+REALISTIC = Scenario("realistic", valve="full", plant_friction="stribeck", u_max=0.03, control_dt=5e-4,
                      position_noise=1e-6, pressure_noise=7e3)
-"""Full-order valve, Coulomb friction, |u| <= 30 mA, 2 kHz ZOH control,
+"""Full-order valve, Stribeck friction, |u| <= 30 mA, 2 kHz ZOH control,
 1 um RMS position noise and 0.1 % of Ps = 7 kPa RMS pressure noise."""
 
 
@@ -103,7 +106,7 @@ class BatchResult(NamedTuple):
         return np.asarray(self.metrics.diverged)
 
     def summary(self, percentiles=(50, 95, 100)) -> dict:
-        """Percentiles of the metrics over the stable cases; see :func:`summarize`."""
+        """Percentiles of the metrics over the completed cases; see :func:`summarize`."""
         return summarize(self.metrics, percentiles)
 
 
@@ -118,18 +121,21 @@ def _percentiles(values: np.ndarray, percentiles) -> dict:
 
 
 def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
-    """{metric: {p50, p95, max, mean}} over the stable cases, plus the case counts.
+    """{metric: {p50, p95, max, mean}} over the cases that reached t_final, plus the case counts.
 
-    Unstable cases are excluded from the statistics (their metrics describe a
-    run cut short) and counted in ``unstable``; ``pressure_limit`` counts
-    cases whose |P_L| reached Ps.  Non-finite statistics are None.
+    Cases that did not reach t_final are excluded from the statistics (their
+    metrics describe a run cut short) and counted: ``unstable`` (DIVERGED:
+    the closed loop), ``max_steps`` and ``step_failed`` (the integrator).
+    ``pressure_limit`` counts cases whose |P_L| reached Ps.  Non-finite
+    statistics are None.
     """
     status = np.asarray(metrics.status)
-    stable = ~np.asarray(metrics.diverged)
-    out = {name: _percentiles(np.asarray(getattr(metrics, name))[stable], percentiles)
+    complete = ~np.asarray(metrics.failed)
+    out = {name: _percentiles(np.asarray(getattr(metrics, name), dtype=float)[complete], percentiles)
            for name in CaseMetrics._fields if name != "status"}
-    out.update(n=int(status.size), unstable=int(np.sum(~stable)),
-               pressure_limit=int(np.sum((status & int(Status.PRESSURE_LIMIT)) != 0)))
+    bit = lambda flag: int(np.sum((status & int(flag)) != 0))  # noqa: E731
+    out.update(n=int(status.size), unstable=bit(Status.DIVERGED), max_steps=bit(Status.MAX_STEPS),
+               step_failed=bit(Status.STEP_FAILED), pressure_limit=bit(Status.PRESSURE_LIMIT))
     return out
 
 
@@ -156,16 +162,21 @@ _batch_jit = jax.jit(_batch_impl, static_argnums=(0, 1))
 
 
 def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
-                  scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
+                  scenario: Scenario = MATCHED, t_final: float | None = None, solver=DEFAULT_SOLVER,
+                  rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+                  max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "forward",
                   t_settle: float | None = None, u_limit: float | None = None, save_every: int | None = None,
-                  fields=None, init_trajectory: bool = True, divergence_threshold: float = 1.0,
-                  checkpoint: bool = False, check_dt: bool = True, partials: str = "sparse",
-                  stages: str = "scan"):
+                  save_dt: float | None = None, fields=None, init_trajectory: bool = True,
+                  divergence_threshold: float = 1.0, checkpoint: bool = False, check_dt: bool = True,
+                  partials: str = "sparse", stages: str = "scan"):
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
     The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
     tuning and worst-case search call it (or its gradient) directly.  ``stages``
-    as in :func:`run_batch` ("auto" decides on this batch's case-steps).
+    as in :func:`run_batch` ("auto" decides on this batch's case-steps);
+    ``adjoint`` as in :func:`~ehs_jax.simulate` (default "forward": plain
+    runs and ``jvp``; tuning's reverse mode passes "reverse").  With
+    ``solver="rk4"`` and no dt the setup's dt is the fixed step.
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be an ehs_jax.Scenario, got {type(scenario).__name__}")
@@ -176,22 +187,26 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     if gains is None:
         gains = setup.pid_gains if pid else setup.gains
     t_final = setup.t_final if t_final is None else t_final
+    if dt is None and isinstance(solver, str) and solver.lower() == "rk4":
+        dt = setup.dt
     c0 = cases.case(0)
     opts = scenario.options()
     if "noise_std" in opts:
         opts["noise_key"] = c0.noise_key
+    keep = () if save_every is None and save_dt is None else _trajectory_fields(fields)
     st, init, dyn = _prepare(c0.plant, setup.model, gains, None if pid else setup.bounds, setup.ref,
-                             t_final=t_final, dt=setup.dt if dt is None else dt, theta_hat0=c0.theta_hat0,
-                             disturbance=c0.disturbance, x0=c0.x0, controller=law,
-                             init_trajectory=init_trajectory, save_every=save_every or 1,
-                             divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
+                             t_final=t_final, theta_hat0=c0.theta_hat0, solver=solver, rtol=rtol, atol=atol, dt=dt,
+                             max_steps=max_steps, adjoint=adjoint, disturbance=c0.disturbance, x0=c0.x0,
+                             controller=law, init_trajectory=init_trajectory, save_every=save_every,
+                             save_dt=save_dt, divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
                              t_settle=t_settle, u_limit=u_limit, check_dt=check_dt,
                              stages="scan" if stages == "auto" else stages, **opts)
-    keep = () if save_every is None else _trajectory_fields(fields)
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
-    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials,
-                             stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
+    numerics = st.solver
+    if isinstance(numerics, FixedStep):
+        numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
+    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics)
     return st, init, dyn
 
 
@@ -220,10 +235,11 @@ def _chunks(n: int, chunk_size: int, n_devices: int) -> tuple[int, list[np.ndarr
 
 
 def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
-              scenario: Scenario = MATCHED, t_final: float | None = None, dt: float | None = None,
-              t_settle: float | None = None, u_limit: float | None = None, chunk_size: int = 1024,
-              devices=None, save_every: int | None = None, fields=None, progress: bool = False,
-              init_trajectory: bool = True, divergence_threshold: float = 1.0,
+              scenario: Scenario = MATCHED, t_final: float | None = None, solver=DEFAULT_SOLVER,
+              rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+              max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None,
+              chunk_size: int = 1024, devices=None, save_every: int | None = None, save_dt: float | None = None,
+              fields=None, progress: bool = False, init_trajectory: bool = True, divergence_threshold: float = 1.0,
               stages: str = "auto") -> BatchResult:
     """Run one controller on every case of a batch.
 
@@ -233,27 +249,30 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         :class:`~ehs_jax.ARCConfig`.
       gains: :class:`~ehs_jax.ARCGains` / :class:`~ehs_jax.PIDGains`; default
         those of ``setup``.
-      setup: the shared model, bounds, reference, dt and horizon
+      setup: the shared model, bounds, reference and horizon
         (:class:`~ehs_jax.Benchmark`; default :func:`~ehs_jax.default_benchmark`).
         Its plant, disturbance and theta_hat0 are replaced by each case's.
       scenario: :class:`Scenario` (default :data:`MATCHED`).
-      t_final, dt: override the setup's horizon and step [s].
+      t_final: override the setup's horizon [s].
+      solver, rtol, atol, dt, max_steps: the numerics, as in
+        :func:`~ehs_jax.simulate` ("rk4" without dt takes the setup's dt).
       t_settle: metrics of e start here [s] (default t_final / 2).
       u_limit: the current [A] whose exceedance ``sat_frac`` counts (default
         the scenario's u_max, else 0.03 A).
       chunk_size: cases per compiled call (rounded up to a multiple of the
         device count); memory grows with it, not with n.
       devices: devices to shard each chunk over (default ``jax.local_devices()``).
-      save_every: also return trajectories decimated to one point every this
-        many control updates (default None: metrics only).
+      save_dt, save_every: also return trajectories, one point every save_dt
+        seconds (or every save_every control updates, "rk4" and sampled-data
+        runs); default None: metrics only.
       fields: which trajectory fields to keep (default all); e.g. ("e", "u").
       progress: show a progress bar over chunks.
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
-      stages: RK4 stage layout, "scan", "unrolled" or "auto" (default):
+      stages: "rk4"'s stage layout, "scan", "unrolled" or "auto" (default):
         unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
         ~1.5x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
     Returns:
-      :class:`BatchResult`.  Unstable cases are flagged in metrics.status, never dropped.
+      :class:`BatchResult`.  Failed cases are flagged in metrics.status, never dropped.
     Raises:
       ValueError: empty batch, leaves of different lengths, or a bad option.
     """
@@ -261,9 +280,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     if u_limit is None:
         u_limit = scenario.u_max if scenario.u_max is not None else 0.03
     st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
-                                  dt=dt, t_settle=t_settle, u_limit=u_limit, save_every=save_every, fields=fields,
-                                  init_trajectory=init_trajectory, divergence_threshold=divergence_threshold,
-                                  stages=stages)
+                                  solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
+                                  t_settle=t_settle, u_limit=u_limit, save_every=save_every, save_dt=save_dt,
+                                  fields=fields, init_trajectory=init_trajectory,
+                                  divergence_threshold=divergence_threshold, stages=stages)
     devices = list(jax.local_devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_RTOL", "DEFAULT_ATOL", "DEFAULT_MAX_STEPS", "ADJOINTS",
+__all__ = ["SOLVERS", "DEFAULT_SOLVER", "DEFAULT_RTOL", "DEFAULT_ATOL", "DEFAULT_MAX_STEPS", "DEFAULT_DT0", "ADJOINTS",
            "Adaptive", "FixedStep", "resolve_solver"]
 
 SOLVERS = ("tsit5", "dopri5", "dopri8", "kvaerno5", "rk4")
@@ -35,6 +35,11 @@ DEFAULT_SOLVER = "tsit5"
 DEFAULT_RTOL = 1e-5
 DEFAULT_ATOL = 1e-5
 DEFAULT_MAX_STEPS = 100_000
+DEFAULT_DT0 = 1e-6
+"""The initial step [s] of an adaptive run when dt is None.  The PI controller
+grows a step at most tenfold per step, so the run reaches its working step
+(10-100 us on the benchmarks) within a few steps.  (diffrax's own initial-step
+estimate is not used: its reverse-mode derivative is NaN on this loop.)"""
 ADJOINTS = ("reverse", "forward")
 """How gradients pass through an adaptive solve: "reverse" (checkpointed
 reverse mode, memory O(log max_steps) states per case) or "forward"
@@ -68,7 +73,7 @@ class Adaptive:
     method: a name of :data:`SOLVERS` or a diffrax ``AbstractAdaptiveSolver`` instance.
     rtol, atol: relative tolerance, and absolute tolerance in units of each
       state component's typical magnitude.
-    dt0: initial step [s], or None for diffrax's estimate.
+    dt0: initial step [s] (default :data:`DEFAULT_DT0`).
     max_steps: step budget (accepted + rejected) over the horizon; with
       sampled-data control each control interval gets its share.
     pcoeff, icoeff: the step-size controller's PI coefficients.
@@ -78,7 +83,7 @@ class Adaptive:
     method: Any = DEFAULT_SOLVER
     rtol: float = DEFAULT_RTOL
     atol: float = DEFAULT_ATOL
-    dt0: float | None = None
+    dt0: float = DEFAULT_DT0
     max_steps: int = DEFAULT_MAX_STEPS
     pcoeff: float = 0.4
     icoeff: float = 0.3
@@ -153,8 +158,8 @@ def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, 
         raise ValueError(f"adjoint must be one of {ADJOINTS}, got {adjoint!r}")
     if not isinstance(max_steps, (int, np.integer)) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
-    dt0 = None if dt is None else _positive("dt", dt)
-    if dt0 is not None:
+    if dt is not None:
+        dt0 = _positive("dt", dt)
         span = t_final if control_dt is None else control_dt
         budget = max_steps if control_dt is None else max_steps // max(int(round(t_final / control_dt)), 1)
         first = dt0 if control_dt is None else min(dt0, control_dt)
@@ -163,4 +168,4 @@ def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, 
             raise ValueError(f"max_steps = {max_steps} cannot cover {where} ({span:g} s) at the initial step "
                              f"dt = {dt0:g} s ({budget} steps of it reach {budget * first:g} s); raise max_steps "
                              "or dt")
-    return Adaptive(name, rtol, atol, dt0, int(max_steps), adjoint=adjoint)
+    return Adaptive(name, rtol, atol, DEFAULT_DT0 if dt is None else dt0, int(max_steps), adjoint=adjoint)

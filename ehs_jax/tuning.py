@@ -41,6 +41,7 @@ from .cases import Cases, sample_cases
 from .devices import case_sharding
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
+from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from .loop import _with_fields
 from .solution import CaseMetrics
 
@@ -161,7 +162,7 @@ def _check_pressure_limit(owner: str, limit) -> None:
 
 def _pressure_excess(m: CaseMetrics, limit: float) -> Array:
     """(n,) max(max_pressure - limit, 0) / (1 - limit): 1 where |P_L| reached P_s; 0 for DIVERGED cases."""
-    return jnp.where(m.diverged, 0.0, jnp.maximum(m.max_pressure - limit, 0.0) / (1.0 - limit))
+    return jnp.where(m.failed, 0.0, jnp.maximum(m.max_pressure - limit, 0.0) / (1.0 - limit))
 
 
 class TuneLoss(NamedTuple):
@@ -181,9 +182,10 @@ class TuneLoss(NamedTuple):
       pressure * mean(max(max_pressure - pressure_limit, 0) / (1 - pressure_limit)),
         max_pressure the run's max |P_L| / P_s: keeps the actuator's force
         headroom (near P_s the loop stiffens and diverges at the benchmark's dt).
-    A DIVERGED case enters R with rms_e = ``diverged_rms`` [m], a constant
-    (no gradient: its truncated run says nothing about the gains); whether a
-    step with such cases is accepted at all is :func:`tune`'s ``max_diverged``.
+    A failed case (DIVERGED, or stopped by the integrator: MAX_STEPS,
+    STEP_FAILED) enters R with rms_e = ``diverged_rms`` [m], a constant (no
+    gradient: its truncated run says nothing about the gains); whether a step
+    with such cases is accepted at all is :func:`tune`'s ``max_diverged``.
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -224,7 +226,7 @@ class TuneLoss(NamedTuple):
 
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
         """{name: scalar} of the loss's parts; "total" is their sum."""
-        diverged = m.diverged
+        diverged = m.failed
         rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), m.rms_e)
         out = {"error": self.reduce(rms_e) / self.e_scale}
         if self.effort:
@@ -297,11 +299,11 @@ class PeakScreen(NamedTuple):
 
     def score(self, m: CaseMetrics, u_limit: float) -> Array:
         """(n,) what ranks the pool: max|u| / u_limit + pressure excess; -inf for DIVERGED cases."""
-        return jnp.where(m.diverged, -jnp.inf, m.max_u / u_limit + self._pressure(m))
+        return jnp.where(m.failed, -jnp.inf, m.max_u / u_limit + self._pressure(m))
 
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
         """{"screen_peak", "total"} on the top_k cases' metrics (a diverged run's peaks count 0)."""
-        current = jnp.where(m.diverged, 0.0, jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
+        current = jnp.where(m.failed, 0.0, jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
         value = self.weight * jnp.mean(current + self._pressure(m))
         return {"screen_peak": value, "total": value}
 
@@ -343,12 +345,13 @@ def load_gains(path):
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
-    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / P_s) over stable
-    cases (None if none), n_unstable, n."""
+    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / P_s) over the cases
+    that reached t_final (None if none); n_unstable (DIVERGED), n_max_steps (stopped by the integrator's
+    step budget), n_failed (every case that did not reach t_final), n."""
     s = summarize(metrics)
     return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
             "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_unstable": s["unstable"],
-            "n": s["n"]}
+            "n_max_steps": s["max_steps"], "n_failed": int(np.sum(np.asarray(metrics.failed))), "n": s["n"]}
 
 
 # ------------------------------------------------------------------ safety back-off
@@ -380,10 +383,10 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str
         tried.append({**label, **heldout_summary(res.metrics)})
         return tried[-1]
 
-    allowed = evaluate(result.initial_gains, fraction=0.0)["n_unstable"] if unstable == "start" else 0
+    allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if unstable == "start" else 0
 
     def holds(summary):
-        return summary["n_unstable"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
+        return summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
 
     return evaluate, holds, tried
 
@@ -512,7 +515,7 @@ def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
         cases, copies)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
-    n_diverged = jnp.sum(metrics.diverged.astype(jnp.int32))
+    n_diverged = jnp.sum(metrics.failed.astype(jnp.int32))
     return terms["total"], (terms, n_diverged)
 
 
@@ -599,16 +602,18 @@ class LossProgram(NamedTuple):
 
 def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,
                  setup: Benchmark | None = None, scenario: Scenario = TUNING, space: GainSpace | None = None,
-                 loss: TuneLoss = TuneLoss(), t_final: float | None = None, dt: float | None = None,
-                 t_settle: float | None = None, u_limit: float = 0.03, stages: str = "scan") -> LossProgram:
+                 loss: TuneLoss = TuneLoss(), t_final: float | None = None, solver=DEFAULT_SOLVER,
+                 rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+                 max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float = 0.03,
+                 stages: str = "scan") -> LossProgram:
     """The tuning loss over batches shaped like ``cases``, or its gradient: what each :func:`tune` step runs.
 
     Args:
       cases: a batch (only its size and structure are used; call the
         program on any batch like it).
-      controller, gains, setup, scenario, space, loss, t_final, dt,
-        t_settle, u_limit: as in :func:`tune` (gains: the base gains, the
-        fields outside the space; default the setup's).
+      controller, gains, setup, scenario, space, loss, t_final, solver,
+        rtol, atol, dt, max_steps, t_settle, u_limit: as in :func:`tune`
+        (gains: the base gains, the fields outside the space; default the setup's).
       mode: "primal" (the loss only), "forward" (one jvp per parameter) or
         "reverse" (checkpointed reverse mode, memory bounded in the horizon).
       stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
@@ -627,8 +632,9 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
     # sparse partials in both modes: since the theta_hat contractions, reverse mode through
     # them is also faster than through the dense ones (20.7x vs 28.3x the primal, 256 cases)
     st, init, dyn = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
-                                  dt=dt, t_settle=t_settle, u_limit=u_limit, checkpoint=mode == "reverse",
-                                  check_dt=False, stages=stages)
+                                  solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
+                                  adjoint="reverse" if mode == "reverse" else "forward", t_settle=t_settle,
+                                  u_limit=u_limit, checkpoint=mode == "reverse", check_dt=False, stages=stages)
     flat0, unravel = ravel_pytree(space.encode(base))
     return LossProgram((st, init, space, loss, mode, dyn, base), flat0, unravel)
 
@@ -658,10 +664,10 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devi
             return value, grad, terms, ok
         pool = jax.device_put(sampler(jax.random.fold_in(k, 1), screen.cases), shard_pool)
         m = jax.device_get(screen_run(trial, pool))
-        diverged = np.asarray(m.diverged)
+        diverged = np.asarray(m.failed)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
         # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
-        n_start = int(np.sum(jax.device_get(screen_run(start, pool)).diverged)) if np.any(diverged) else 0
+        n_start = int(np.sum(jax.device_get(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
         peak, peak_grad, _ = jax.device_get(screen_grad(trial, jax.device_put(pool.take(top), shard_top)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
@@ -670,13 +676,13 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devi
     return evaluate
 
 
-def _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, dt, scenario,
-            gains0) -> dict:
+def _config(controller, space, loss, batch_size, learning_rate, clip_norm, gradient, key, t_final, numerics: dict,
+            scenario, gains0) -> dict:
     """What a checkpoint must match to be resumed."""
     return {"controller": controller if isinstance(controller, str) else repr(controller),
             "space": [list(s) if not isinstance(s, tuple) else [s[0], s[1], s[2]] for s in space.specs],
             "loss": loss._asdict(), "batch_size": batch_size, "learning_rate": learning_rate,
-            "clip_norm": clip_norm, "gradient": gradient, "t_final": t_final, "dt": dt,
+            "clip_norm": clip_norm, "gradient": gradient, "t_final": t_final, "numerics": numerics,
             "scenario": scenario._asdict(), "initial_gains": gains_to_dict(gains0),
             "key": np.asarray(jax.random.key_data(key)).tolist()}
 
@@ -715,8 +721,9 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
-         max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, dt: float | None = None,
-         t_settle: float | None = None, u_limit: float = 0.03, devices=None,
+         max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, solver=DEFAULT_SOLVER,
+         rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+         max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float = 0.03, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
          progress: bool = True) -> TuneResult:
     """Tune controller gains by gradient descent on a batch loss over uncertain plants.
@@ -728,9 +735,10 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       controller: "arc" (or another name of the ARC family, e.g. "drc") or "pid".
       gains: starting gains (default the setup's: the design notes' balanced
         ARC gains, or :class:`PIDGains`).
-      setup, scenario, t_final, dt, t_settle: the simulated loop, as in
-        :func:`~ehs_jax.run_batch` (default the tuning benchmark: 2 s at
-        dt = 2e-5 s, errors after 1 s, :data:`TUNING`).
+      setup, scenario, t_final, t_settle: the simulated loop, as in
+        :func:`~ehs_jax.run_batch` (default the tuning benchmark: 2 s,
+        errors after 1 s, :data:`TUNING`).
+      solver, rtol, atol, dt, max_steps: the numerics, as in :func:`~ehs_jax.simulate`.
       n_steps: gradient evaluations (accepted or rejected).
       sampler: (key, n) -> :class:`~ehs_jax.Cases`; default :func:`tuning_cases`.
       space: :class:`GainSpace` (default :func:`gain_space` of the controller).
@@ -751,8 +759,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         for the training batch and the screen's top_k separately.
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
-      max_diverged: a trial whose batch has more DIVERGED cases than this is
-        rejected (default 0; a baseline that already diverges on some plants
+      max_diverged: a trial whose batch has more failed cases (DIVERGED, or
+        stopped by the integrator: MAX_STEPS) than this is rejected (default 0; a baseline that already diverges on some plants
         at its starting gains needs a tolerance to move at all).
       devices: the batch is sharded over these (default all local devices
         that divide batch_size).
@@ -775,12 +783,14 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
             raise ValueError(f"screen must be a PeakScreen or None, got {screen!r}")
         screen.validate()  # before its sizes are used
     t_final = setup.t_final if t_final is None else t_final
-    dt = setup.dt if dt is None else dt
+    numerics = {"solver": solver if isinstance(solver, str) else repr(solver), "rtol": rtol, "atol": atol, "dt": dt,
+                "max_steps": max_steps}
 
     def prepare(n, objective, horizon, settle):
         return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, resolve_gradient(gradient, n),
                             gains=gains, setup=setup, scenario=scenario, space=space, loss=objective,
-                            t_final=horizon, dt=dt, t_settle=settle, u_limit=u_limit)
+                            t_final=horizon, solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
+                            t_settle=settle, u_limit=u_limit)
 
     value_and_grad = prepare(batch_size, loss, t_final, t_settle)
     base, flat0, unravel = value_and_grad.base, value_and_grad.flat0, value_and_grad.unravel
@@ -798,7 +808,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
 
     # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, value_and_grad.mode, key,
-                     t_final, dt, scenario, base)
+                     t_final, numerics, scenario, base)
     config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
                   u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
     if screen is not None:

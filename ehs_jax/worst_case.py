@@ -31,7 +31,9 @@ from .devices import case_sharding
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
-from .simulate import diverged, resolve_controller
+from .simulate import resolve_controller
+from .solution import diverged, failed
+from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 
 __all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
 
@@ -165,7 +167,15 @@ _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
 
 
 def _stable(status):
-    return ~diverged(np.asarray(status))
+    """Bool: the run reached t_final (its rms_e and gradient are usable)."""
+    return ~failed(np.asarray(status))
+
+
+def _score(rms, status):
+    """What the search ranks: rms_e; +inf for a divergence (the worst case there is); -inf where the
+    integrator stopped the run (MAX_STEPS: no verdict on the loop there)."""
+    status = np.asarray(status)
+    return np.where(diverged(status), np.inf, np.where(_stable(status), rms, -np.inf))
 
 
 def _lanes(q: Array, devices) -> Array:
@@ -195,6 +205,8 @@ def _family(controllers) -> tuple[list, Any]:
 def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
                       learning_rate: float = 0.05, gains=None, setup: Benchmark | None = None,
                       scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
+                      solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
+                      dt: float | None = None, max_steps: int = DEFAULT_MAX_STEPS,
                       box: SearchBox | None = None, devices=None, progress: bool = False):
     """Search the uncertainty box for the case of largest rms tracking error.
 
@@ -207,6 +219,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
         nearly as much as many).  PID is searched alone.
       gains, setup, scenario, t_final, t_settle: as in :func:`ehs_jax.run_batch`
         (gains shared by every controller of a sequence).
+      solver, rtol, atol, dt, max_steps: the numerics, as in :func:`ehs_jax.simulate`.
       n_starts: random starts ascended at once.  n_iters: ascent steps.
       learning_rate: Adam step in unit-box coordinates.
       box: :class:`SearchBox` (default: Omega_theta and a tone amplitude that
@@ -216,7 +229,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     Returns:
       :class:`WorstCase` for one controller; {name: :class:`WorstCase`} for a
       sequence (search_s and random_s are then the joint wall times).  A start
-      that diverges counts as the worst case (status DIVERGED); its gradient is not used.
+      that diverges counts as the worst case (status DIVERGED); its gradient is not used, nor that of
+      a start the integrator stopped (MAX_STEPS), which is no candidate.
     """
     for name, value in (("n_starts", n_starts), ("n_iters", n_iters)):
         if not isinstance(value, int) or value < 1:
@@ -230,7 +244,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     dtype = jnp.result_type(float)
     q0 = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
     st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), names[0] if configs is None else "arc",
-                                  gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle)
+                                  gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
+                                  solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
     args = (st, init, dyn, configs, box, setup)
     q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
 
@@ -272,13 +287,13 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
 
 def _result(hist, stat, pts, random_rms, random_status, box, n_random, search_s, random_s) -> WorstCase:
     """One controller's WorstCase from its (n_iters + 1, n_starts) history."""
-    score = np.where(_stable(stat), hist, np.inf)  # a divergence is the worst case there is
+    score = _score(hist, stat)
     i, j = np.unravel_index(np.argmax(np.nan_to_num(score, nan=-np.inf)), score.shape)
     best_q = pts[i, j]
     lo, hi = np.asarray(box.theta_min), np.asarray(box.theta_max)
-    random_score = np.where(_stable(random_status), random_rms, np.inf)
+    random_score = _score(random_rms, random_status)
     random_worst = float(np.max(random_score))
-    best = float(hist[i, j]) if np.isfinite(score[i, j]) else float("inf")
+    best = float(hist[i, j]) if np.isfinite(score[i, j]) else (float("inf") if score[i, j] > 0 else float("nan"))
     return WorstCase(q=best_q, theta=lo + (hi - lo) * best_q[:3], amplitude=float(box.amplitude * best_q[3]),
                      omega=float(box.band[0] + (box.band[1] - box.band[0]) * best_q[4]),
                      phase=float(2 * np.pi * best_q[5]), rms_e=best, status=int(stat[i, j]), history=hist,
@@ -287,4 +302,4 @@ def _result(hist, stat, pts, random_rms, random_status, box, n_random, search_s,
                      ratio=best / random_worst if np.isfinite(best) and np.isfinite(random_worst) and random_worst > 0
                      else float("nan"),
                      n_simulations=n_random, search_s=search_s, random_s=random_s,
-                     random_diverged=int(np.sum(~_stable(random_status))))
+                     random_diverged=int(np.sum(diverged(np.asarray(random_status)))))

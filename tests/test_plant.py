@@ -74,6 +74,35 @@ def test_friction_models():
         ej.friction(v, p, "viscous")
 
 
+def test_stribeck_friction_is_simscapes_translational_friction():
+    p = ej.PlantParams()
+    v = np.concatenate([-np.logspace(-6, 0, 200)[::-1], [0.0], np.logspace(-6, 0, 200)])
+    # Simscape's law written out independently: v_St = sqrt(2) v_brk, v_Coul = v_brk / 10
+    v_st, v_coul = np.sqrt(2.0) * p.v_brk, p.v_brk / 10.0
+    want = (np.sqrt(2 * np.e) * (p.F_brk - p.Fc) * np.exp(-((v / v_st) ** 2)) * v / v_st
+            + p.Fc * np.tanh(v / v_coul))
+    got = np.asarray(ej.friction(jnp.asarray(v), p, "stribeck"))
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    assert np.array_equal(got, -got[::-1])                    # odd in v
+    # the breakaway peak: F_brk at v_brk (tanh(10) = 1 - 4e-9), Fc beyond the hump
+    assert float(ej.friction(p.v_brk, p)) == pytest.approx(p.F_brk, rel=1e-7)
+    fine = np.linspace(0.0, 0.01, 100001)
+    peak = np.asarray(ej.friction(jnp.asarray(fine), p))
+    assert fine[np.argmax(peak)] == pytest.approx(p.v_brk, rel=2e-3) and peak.max() <= p.F_brk
+    assert float(ej.friction(0.05, p)) == pytest.approx(p.Fc, rel=1e-12)
+    # smooth through v = 0 (what an error-controlled solver needs): the slope there in closed form
+    slope = float(jax.grad(lambda s: ej.friction(s, p))(0.0))
+    assert slope == pytest.approx(np.sqrt(2 * np.e) * (p.F_brk - p.Fc) / v_st + p.Fc / v_coul, rel=1e-12)
+    # every law stays within friction_bound of the controller's tanh model (it enters d~ / m)
+    for law in ("stribeck", "coulomb", "tanh"):
+        gap = np.max(np.abs(np.asarray(ej.friction(jnp.asarray(v), p, law)) - np.asarray(ej.friction(jnp.asarray(v), p, "tanh"))))
+        assert gap <= float(p.friction_bound), law
+    with pytest.raises(ValueError, match="F_brk"):
+        ej.PlantParams(F_brk=5.0)                             # breakaway below Coulomb
+    with pytest.raises(ValueError, match="v_brk"):
+        ej.PlantParams(v_brk=0.0)
+
+
 def test_pressure_beyond_supply_gives_zero_flow_not_nan():
     p = ej.PlantParams()
     assert float(ej.load_flow(8e6, 1e-4, p)) == 0.0
