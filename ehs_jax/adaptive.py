@@ -316,8 +316,11 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
                           t_final, num.dt0, y0, args=dyn, saveat=dfx.SaveAt(ts=ts, t1=True, solver_state=True),
                           stepsize_controller=_controller(num, loop, atol, n), adjoint=num.adjoint_object(),
                           event=dfx.Event(diverging), max_steps=num.max_steps, throw=False)
-    y_end, t_end = sol.ys[-1], sol.ts[-1]
-    maxima = _best(sol.solver_state[1])
+    # the end of the last accepted step, also where the run stopped early (diffrax leaves a
+    # failed run's saved t1 at inf)
+    peaks = sol.solver_state[1]
+    y_end, t_end = peaks.y[1], peaks.t[1]
+    maxima = _best(peaks)
     x_end = loop.to_physical(y_end[:nx])
     final_e = jnp.abs(x_end[0] - loop.ref(t_end)[0])
     metrics = _metrics(loop, y_end[n:], maxima, final_e, t_end, _status(sol, maxima),

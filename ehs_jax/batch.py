@@ -30,6 +30,7 @@ from . import _tree
 from ._progress import progress_bar
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
+from .grouping import Pilot
 from .loop import _Dyn, _Record, _Static
 from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep
@@ -240,7 +241,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
               max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None,
               chunk_size: int = 1024, devices=None, save_every: int | None = None, save_dt: float | None = None,
               fields=None, progress: bool = False, init_trajectory: bool = True, divergence_threshold: float = 1.0,
-              stages: str = "auto") -> BatchResult:
+              stages: str = "auto", group: Pilot | None = Pilot()) -> BatchResult:
     """Run one controller on every case of a batch.
 
     Args:
@@ -271,6 +272,9 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       stages: "rk4"'s stage layout, "scan", "unrolled" or "auto" (default):
         unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
         ~1.5x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
+      group: a :class:`~ehs_jax.Pilot` that orders the cases by difficulty
+        before chunking (adaptive continuous-control runs of more than one
+        chunk; one extra compile), or None: chunks in the given order.
     Returns:
       :class:`BatchResult`.  Failed cases are flagged in metrics.status, never dropped.
     Raises:
@@ -292,7 +296,24 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     name = controller if isinstance(controller, str) else repr(controller)
 
     start = time.perf_counter()
+    order = np.arange(n)
+    if group is not None and st.solver.adaptive and st.n_sub == 0 and len(index) > 1:
+        pilot, _ = _run_chunks(group.validate().static(st), init, dyn, cases, index, shard, None)
+        order = group.order(pilot.n_steps, pilot.n_rejected)
+        index = [order[i] for i in index]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
+    metrics, record = _run_chunks(st, init, dyn, cases, index, shard, bar)
+    bar.close()
+    back = np.argsort(order)  # the inverse permutation: results in the cases' own order
+    metrics = jax.tree_util.tree_map(lambda a: a[back], metrics)
+    if record is not None:
+        record = jax.tree_util.tree_map(lambda a: a[back], record)
+    trajectories = None if record is None else _solution(st, dyn, metrics, record)
+    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start)
+
+
+def _run_chunks(st, init, dyn, cases, index, shard, bar):
+    """(metrics, record or None) of the cases index[0], index[1], ... concatenated, padding dropped."""
     pending, done = None, []
     for i in range(len(index) + 1):
         # dispatch chunk i before collecting chunk i - 1, so that the host's
@@ -302,12 +323,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
             launched = _batch_jit(st, init, dyn, jax.device_put(cases.take(index[i]), shard))
         if pending is not None:
             done.append(jax.device_get(pending))
-            bar.update(1)
+            if bar is not None:
+                bar.update(1)
         pending = launched
-    bar.close()
-    metrics, record = _concatenate(done, n)
-    trajectories = None if record is None else _solution(st, dyn, metrics, record)
-    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start)
+    return _concatenate(done, case_count(cases))
 
 
 def _concatenate(parts, n):

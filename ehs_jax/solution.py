@@ -46,12 +46,17 @@ class CaseMetrics(NamedTuple):
     """Scalar summaries of one run.
 
     What they sample depends on the engine.  The adaptive solvers integrate
-    the RMS-type metrics exactly, as quadrature states of the ODE (t_settle a
-    step boundary), and take the maxima over the accepted steps' end points;
-    with sampled-data control the current and V4 are those of the control
-    instants (u is held between them).  The fixed-step RK4 engine takes both
-    over its step points (a Riemann sum of the samples at every step and at
-    t_final), as in its first version.
+    the RMS-type metrics and sat_frac as quadrature states of the ODE, with
+    t_settle a step boundary: exact to the solver's tolerance, except that
+    sat_frac, the integral of a discontinuous indicator, is off by up to a
+    step length at each crossing of u_limit.  They take the maxima at the
+    accepted steps' end points, which sample a peak to O(h^2); max |u| is
+    also evaluated at each local peak's parabolic vertex on the solution's
+    Hermite interpolant (O(h^4)), since the valve's limit is checked against
+    it.  With sampled-data control the current and V4 are those of the
+    control instants (u is held between them).  The fixed-step RK4 engine
+    takes both over its step points (a Riemann sum of the samples at every
+    step and at t_final), as in its first version.
 
     rms_e, max_e: RMS and max of |e| = |x_L - x_Ld| over t >= t_settle [m].
     final_e: |e| at the end of the run [m].  max_u: max |u| applied [A].

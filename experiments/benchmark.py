@@ -55,7 +55,7 @@ import numpy as np  # noqa: E402
 
 from ehs_jax import batch  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
-from ehs_jax.simulate import _bind, _with_fields  # noqa: E402
+from ehs_jax.loop import _bind, _with_fields  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import peers  # noqa: E402
@@ -144,7 +144,7 @@ def flop_count(n: int = 64) -> dict:
     let XLA fold some of the law away.
     """
     cases = ej.sample_cases(jax.random.key(0), n)
-    st, init, dyn = batch.prepare_batch(cases, "arc", t_final=0.01)
+    st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=0.01)
     bound = lambda case: _case_loop(st, init, dyn, case)  # noqa: E731
     s0 = jax.vmap(lambda case: bound(case)[1])(cases)
 
@@ -180,7 +180,7 @@ def gradient_flop_count(n: int = 64) -> dict:
     traffic, worse).
     """
     cases = ej.tuning_cases(jax.random.key(1), n)
-    program = ej.loss_program(cases, "arc", "primal", t_final=0.01, stages="unrolled")
+    program = ej.loss_program(cases, "arc", "primal", solver="rk4", t_final=0.01, stages="unrolled")
     st, init, space, _, _, dyn, base = program.args
     # the tuned gains per case, differentiated as such: the program decodes them once per run, not per step
     decoded = space.decode(program.unravel(program.flat0), base)
@@ -211,7 +211,7 @@ def gradient_flop_count(n: int = 64) -> dict:
 def _batch_run(controller: str, n_cases: int, t_final: float, stages: str = "auto"):
     """(run, steps): run() -> the metrics of ej.run_batch on n_cases benchmark cases, one chunk."""
     cases = ej.sample_cases(jax.random.key(0), n_cases)
-    return (lambda: ej.run_batch(cases, controller, t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
+    return (lambda: ej.run_batch(cases, controller, solver="rk4", t_final=t_final, chunk_size=n_cases, stages=stages).metrics,
             round(t_final / 2e-5))
 
 
@@ -261,7 +261,7 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     cases = _sharded(ej.sample_cases(jax.random.key(0), n_cases), n_cases)
     out = []
     for steps in step_counts:
-        st, init, dyn = batch.prepare_batch(cases, "arc", t_final=steps * 2e-5)
+        st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
         compiled = batch._batch_jit.lower(st, init, dyn, cases).compile()
         out.append({"cases": n_cases, "steps": steps, **_memory(compiled)})
     return out
@@ -270,7 +270,7 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
 def gradients(n_cases: int, t_final: float, repeats: int, modes=ej.GRADIENT_MODES) -> dict:
     """The tuning loss (primal) and its gradients as ej.tune runs them, in case-steps/s."""
     cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
-    programs = {mode: ej.loss_program(cases, "arc", mode, t_final=t_final) for mode in modes}
+    programs = {mode: ej.loss_program(cases, "arc", mode, solver="rk4", t_final=t_final) for mode in modes}
     flat = programs["primal"].flat0
     steps = round(t_final / 2e-5)
     out = {"cases": n_cases, "steps": steps, "parameters": int(flat.shape[0])}
@@ -287,7 +287,7 @@ def gradient_memory(n_cases: int, steps: int) -> dict:
     cases = _sharded(ej.tuning_cases(jax.random.key(1), n_cases), n_cases)
     out = {"cases": n_cases, "steps": steps}
     for mode in ("forward", "reverse"):
-        program = ej.loss_program(cases, "arc", mode, t_final=steps * 2e-5)
+        program = ej.loss_program(cases, "arc", mode, solver="rk4", t_final=steps * 2e-5)
         out[mode] = _memory(program.lower(program.flat0, cases).compile())
     return out
 
@@ -298,7 +298,7 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
     steps = round(t_final / setup.dt)
     ours = {}
     for stages in ej.STAGES:
-        run_ours = lambda stages=stages: ej.run_batch(cases, "arc", t_final=t_final, chunk_size=n_cases,  # noqa: E731
+        run_ours = lambda stages=stages: ej.run_batch(cases, "arc", solver="rk4", t_final=t_final, chunk_size=n_cases,  # noqa: E731
                                                       stages=stages).metrics
         t = timed(run_ours, repeats)
         ours[stages] = {**t, "case_steps_per_s": n_cases * steps / t["median_s"]}
@@ -317,7 +317,7 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
 def peer_scipy(n_cases: int, t_final: float) -> dict:
     setup = ej.default_benchmark()
     cases = ej.sample_cases(jax.random.key(2), n_cases)
-    final_e = np.asarray(ej.run_batch(cases, "arc", t_final=t_final).metrics.final_e)
+    final_e = np.asarray(ej.run_batch(cases, "arc", solver="rk4", t_final=t_final).metrics.final_e)
     steps = round(t_final / setup.dt)
     out = {"cases": n_cases, "steps_equivalent": steps, "rtol": 1e-8, "atol": 1e-12}
     for method in ("LSODA", "RK45"):

@@ -65,14 +65,14 @@ def _worker(precision: str, cases_file: str, sizes, steps: int, repeats: int, er
               for i, k in enumerate(is_key)]
     error_cases = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
     n_err = error_cases.n
-    m = ej.run_batch(error_cases, "arc", t_final=error_t_final, t_settle=error_t_final / 2,
+    m = ej.run_batch(error_cases, "arc", solver="rk4", t_final=error_t_final, t_settle=error_t_final / 2,
                      chunk_size=n_err).metrics
     result = {"precision": precision, "dtype": str(np.asarray(m.rms_e).dtype), "device": jax.devices()[0].device_kind,
               "devices": len(jax.devices()), "metrics": {f: np.asarray(getattr(m, f)).tolist()
                                                          for f in ("rms_e", "max_u", "status")}, "speed": []}
     for n in sizes:
         cases = ej.sample_cases(jax.random.key(1), n)
-        t = timed(lambda: ej.run_batch(cases, "arc", t_final=steps * DT, chunk_size=n).metrics.rms_e, repeats)
+        t = timed(lambda: ej.run_batch(cases, "arc", solver="rk4", t_final=steps * DT, chunk_size=n).metrics.rms_e, repeats)
         rate = n * steps / t["median_s"]
         result["speed"].append({"cases": n, "steps": steps, **t, "case_steps_per_s": rate})
         print(f"  {precision} {n} cases x {steps} steps: {rate:.3g} case-steps/s", flush=True)

@@ -11,9 +11,9 @@ sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
 each controller and scenario it also runs the worst-case search (projected
 gradient ascent, ``ej.worst_case_search``; the ARC family in one joint search
 from the same starts, PID alone) and random sampling at the same number of
-simulations, and re-runs the unstable cases at dt/4 (those stable there are
-RK4 stiffness at dt, not closed-loop instability).  Writes
-OUT/robustness.json and OUT/*.png.
+simulations, and re-runs every failed case (DIVERGED or MAX_STEPS) under a
+tight reference (Dopri8 at rtol = atol = 1e-10): a case counts as unstable
+only if it diverges there too.  Writes OUT/robustness.json and OUT/*.png.
 """
 
 from __future__ import annotations
@@ -44,13 +44,19 @@ SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio")
 
 
-def _save_every(t_final: float, scenario: ej.Scenario, dt: float, points: int = 200) -> int:
-    step = scenario.control_dt or dt
-    n = int(round(t_final / step))
+REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=2_000_000)
+"""The tight reference that decides whether a failed case is unstable."""
+
+
+def _save_dt(t_final: float, scenario: ej.Scenario, points: int = 200) -> float:
+    """About `points` saved points, on the control grid when control is sampled."""
+    if scenario.control_dt is None:
+        return t_final / points
+    n = int(round(t_final / scenario.control_dt))
     every = max(1, n // points)
     while n % every:
         every -= 1
-    return every
+    return every * scenario.control_dt
 
 
 def _search_groups(controllers) -> list[list[str]]:
@@ -59,29 +65,31 @@ def _search_groups(controllers) -> list[list[str]]:
     return [g for g in (family, ["pid"] if "pid" in controllers else []) if g]
 
 
-def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 64) -> dict:
-    """Re-run a controller's unstable cases at dt/4: stiffness (stable there) or instability."""
-    idx = np.flatnonzero(res.unstable)
-    out = {"n": int(idx.size), "dt": setup.dt / 4, "still_unstable": 0, "cases": idx.tolist()}
+def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 16) -> dict:
+    """Re-run a controller's failed cases under the tight reference: integrator artefact or instability."""
+    idx = np.flatnonzero(np.asarray(res.metrics.failed))
+    out = {"n": int(idx.size), "reference": REFERENCE, "still_unstable": 0, "cases": idx.tolist()}
     if idx.size == 0:
         return out
     # padded to whole blocks (repeats of the cases): one compiled shape for any count
     padded = np.resize(idx, -(-idx.size // block) * block)
     again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
-                         t_settle=t_settle, dt=setup.dt / 4, chunk_size=block)
+                         t_settle=t_settle, chunk_size=block, **REFERENCE)
     out["still_unstable"] = int(np.sum(again.unstable[:idx.size]))
+    out["max_steps_at_reference"] = int(np.sum((np.asarray(again.metrics.status[:idx.size])
+                                                & int(ej.Status.MAX_STEPS)) != 0))
     return out
 
 
 def _table(name: str, rows: dict) -> None:
     print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
-          f"{'unstable':>9} {'at dt/4':>8} {'worst rms':>10} {'x random':>9}   [um, mA]")
+          f"{'failed':>9} {'at ref':>8} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
         rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
-              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable']:9d} {r['unstable_recheck']['still_unstable']:8d} "
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable_recheck']['n']:9d} {r['unstable_recheck']['still_unstable']:8d} "
               f"{fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
@@ -132,9 +140,10 @@ def main(argv=None) -> dict:
 
     t_start = time.perf_counter()
     report = {"config": {
-        "cases": args.cases, "t_final": args.t_final, "t_settle": t_settle, "dt": setup.dt, "seed": args.seed,
+        "cases": args.cases, "t_final": args.t_final, "t_settle": t_settle, "seed": args.seed,
+        "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
         "sample_cases": "ej.sample_cases(key, n): theta uniform over Omega_theta, d~ mixed constant/sinusoid/"
-                        "multisine in 2-20 rad/s with sum|a| < delta_d - Fc theta1max, x0 uniform +-(2 mm, "
+                        "multisine in 2-20 rad/s with sum|a| < delta_d - max(F_brk, Fc) theta1max, x0 uniform +-(2 mm, "
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
         "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
         "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
@@ -146,16 +155,16 @@ def main(argv=None) -> dict:
         "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1"},
         "percentiles": "over stable cases; unstable counted separately",
-        "unstable_recheck": "each controller's unstable cases re-run at dt/4: still_unstable of n diverge there "
-                            "too; the others are RK4 stiffness at dt (design notes), not closed-loop instability",
+        "unstable_recheck": "each controller's failed cases (DIVERGED or MAX_STEPS) re-run under the reference: "
+                            "still_unstable of n diverge there too; the others are integrator artefacts",
     }, "scenarios": {}}
     figures = []
     for s_name, scenario in SCENARIOS.items():
-        save_every = _save_every(args.t_final, scenario, setup.dt)
+        save_dt = _save_dt(args.t_final, scenario)
         results, rows = {}, {}
         for c in args.controllers:
             res = ej.run_batch(cases, c, setup=setup, scenario=scenario, t_final=args.t_final, t_settle=t_settle,
-                               chunk_size=args.chunk, save_every=save_every, fields=("e", "u", "theta_hat", "V4"),
+                               chunk_size=args.chunk, save_dt=save_dt, fields=("e", "u", "theta_hat", "V4"),
                                progress=True)
             summary = res.summary()
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
@@ -169,7 +178,7 @@ def main(argv=None) -> dict:
                                              n_iters=iters, progress=True)
                 for c, wc in found.items():
                     rows[c]["worst_case"] = wc.as_dict()
-        report["scenarios"][s_name] = {"controllers": rows, "save_every": save_every}
+        report["scenarios"][s_name] = {"controllers": rows, "save_dt": save_dt}
         _table(s_name, rows)
         if {"arc", "drc"} <= set(results):
             figures += _figures(args.out, s_name, results, cases)

@@ -3,9 +3,10 @@
     python experiments/tune.py [--cases 64] [--heldout 1024] [--steps N] [--out results/tune]
 
 The benchmark (fixed so that runs compare): the design notes' plant and
-uncertainty set with Coulomb friction in the true plant; d = d_n + a sin(w t +
+uncertainty set with Stribeck friction in the true plant; d = d_n + a sin(w t +
 phi) with a < 1.4 m/s^2 and w in [2, 20] rad/s per case; reference
-0.05 sin(2 pi t) m; T = 2 s at dt = 2e-5 s; rms error over t in [1, 2] s;
+0.05 sin(2 pi t) m; T = 2 s on the default engine (ej.DEFAULT_SOLVER at
+ej.DEFAULT_RTOL); rms error over t in [1, 2] s;
 |u| <= 30 mA (penalized in the loss against --u-margin x 30 mA, and checked
 on the held-out cases; the loop is not clipped, so a held-out max |u| <=
 u_max is the gains' own doing).  ARC's initialization filter (52) has its
@@ -25,7 +26,7 @@ may not diverge on more screened plants than the starting gains do.  The
 screen also watches the actuator's force headroom, max |P_L| / P_s above
 --pressure-limit: where |P_L| nears P_s the valve's flow gain vanishes,
 the law's inversion of it asks for ever more current, and the loop
-stiffens and diverges at dt (measured with the earlier tuned gains: filter
+stiffens (measured with the earlier tuned gains on the fixed-step engine: filter
 pole 40 diverges on 8 of 8192 plants, all heavy with d_n < -7.9 m/s^2,
 pole 20 on none; README).
 
@@ -33,12 +34,11 @@ ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
 steps.  Every training step draws a fresh batch of --cases cases from the
 training key stream; the held-out batch comes from a disjoint key.  The tuned
-ARC gains are re-validated at dt/2 on a subset of the held-out cases, so that
-tuning cannot exploit the integrator.
+ARC gains are re-validated at a 100x tighter tolerance on a subset of the
+held-out cases, so that tuning cannot exploit the integrator.
 
 A finite training batch cannot reveal the rare case that the tuned gains make
-too stiff for dt (measured: 6 of 1024 held-out cases diverged at a last
-iterate, all stable at dt/4), and the fresh-batch loss is noisy.  So the
+too stiff, and the fresh-batch loss is noisy.  So the
 gains are chosen on a validation batch from the training stream
 (ej.select_validated): of the final point and the --n-best visited points of
 lowest training loss, the one of lowest validation error with no divergence
@@ -79,9 +79,13 @@ def _fmt(value, scale: float) -> str:
     return "-" if value is None else f"{value * scale:.3g}"
 
 
-def _evaluate(cases, controller, gains, t_final, dt=None, label=""):
-    res = ej.run_batch(cases, controller, gains=gains, scenario=ej.TUNING, u_limit=U_MAX, t_final=t_final, dt=dt,
-                       progress=True)
+TIGHT = dict(rtol=ej.DEFAULT_RTOL / 100, atol=ej.DEFAULT_ATOL / 100)
+"""The re-validation's numerics: the default solver at a 100x tighter tolerance."""
+
+
+def _evaluate(cases, controller, gains, t_final, numerics=None, label=""):
+    res = ej.run_batch(cases, controller, gains=gains, scenario=ej.TUNING, u_limit=U_MAX, t_final=t_final,
+                       progress=True, **(numerics or {}))
     summary = ej.heldout_summary(res.metrics)
     summary["wall_s"] = res.wall_s
     print(f"  {label:<28} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  p95 {_fmt(summary['p95_rms_e'], 1e6)} um"
@@ -171,14 +175,14 @@ def main() -> None:
     ap.add_argument("--tune-filter-pole", action="store_true", help="ARC also tunes the initialization filter pole")
     ap.add_argument("--validation", type=int, default=512, help="validation cases of the selection / back-off")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
-    ap.add_argument("--half-dt-cases", type=int, default=256, help="held-out cases re-run at dt/2")
+    ap.add_argument("--tight-cases", type=int, default=256, help="held-out cases re-run at a 100x tighter tolerance")
     ap.add_argument("--checkpoint-every", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="continue from OUT/*_checkpoint.npz")
     args = ap.parse_args()
     start = time.perf_counter()
     k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
     heldout = ej.tuning_cases(k_heldout, args.heldout)
-    half = heldout.take(np.arange(min(args.half_dt_cases, args.heldout)))
+    half = heldout.take(np.arange(min(args.tight_cases, args.heldout)))
     # from the training stream, past every step's batch: disjoint from the held-out key
     validation = ej.tuning_cases(jax.random.fold_in(k_train, 10 ** 6), args.validation)
     setup = ej.default_benchmark()
@@ -206,9 +210,9 @@ def main() -> None:
         tuned = bo.gains
         print(f"{controller.upper()}: held-out after")
         after, rms[(controller.upper(), "after")] = _evaluate(heldout, controller, tuned, args.t_final, label="tuned")
-        at_dt, _ = _evaluate(half, controller, tuned, args.t_final, label=f"tuned, {half.n} cases, dt")
-        at_half, _ = _evaluate(half, controller, tuned, args.t_final, dt=setup.dt / 2,
-                               label=f"tuned, {half.n} cases, dt/2")
+        at_dt, _ = _evaluate(half, controller, tuned, args.t_final, label=f"tuned, {half.n} cases, default")
+        at_half, _ = _evaluate(half, controller, tuned, args.t_final, numerics=TIGHT,
+                               label=f"tuned, {half.n} cases, rtol/100")
         ej.save_gains(args.out / f"{controller}_gains.json", tuned)
         ratio = before["mean_rms_e"] / after["mean_rms_e"] if after["mean_rms_e"] else None
         report[controller] = {
@@ -217,16 +221,17 @@ def main() -> None:
             "selection": {"step": bo.step, "fraction": bo.fraction, "validation_cases": validation.n,
                           "tried": tried},
             "history": _history(res), "heldout_before": before, "heldout_after": after,
-            "half_dt_check": {"n": half.n, "mean_rms_e_dt": at_dt["mean_rms_e"],
-                              "mean_rms_e_half_dt": at_half["mean_rms_e"],
-                              "relative_change": abs(at_half["mean_rms_e"] / at_dt["mean_rms_e"] - 1)
-                              if at_dt["mean_rms_e"] and at_half["mean_rms_e"] else None,
-                              "n_unstable_half_dt": at_half["n_unstable"]},
+            "tight_check": {"n": half.n, "numerics": TIGHT, "mean_rms_e": at_dt["mean_rms_e"],
+                            "mean_rms_e_tight": at_half["mean_rms_e"],
+                            "relative_change": abs(at_half["mean_rms_e"] / at_dt["mean_rms_e"] - 1)
+                            if at_dt["mean_rms_e"] and at_half["mean_rms_e"] else None,
+                            "n_unstable_tight": at_half["n_unstable"]},
             "improvement": ratio}
     arc, pid = report["arc"], report["pid"]
     data = {
         "config": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                   "dt": setup.dt, "t_settle": args.t_final / 2, "u_max": U_MAX,
+                   "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
+                   "t_settle": args.t_final / 2, "u_max": U_MAX,
                    "reference": "0.05 sin(2 pi t) m", "disturbance": "d_n + a sin(w t + phi), a < 1.4, w in [2, 20]",
                    "tuned": list(runs["ARC"].space.names), "devices": N_DEVICES, "machine": platform.processor()
                    or platform.machine(), "jax": jax.__version__},
@@ -234,13 +239,13 @@ def main() -> None:
         "initial_gains": arc["initial_gains"], "tuned_gains": arc["tuned_gains"],
         "loss_history": arc["history"]["loss_um"], "n_rejected": arc["history"]["n_rejected"],
         "heldout_before": arc["heldout_before"], "heldout_after": arc["heldout_after"],
-        "half_dt_check": arc["half_dt_check"], "improvement": arc["improvement"],
+        "tight_check": arc["tight_check"], "improvement": arc["improvement"],
         "targets": {"improvement_at_least_10x": bool(arc["improvement"] and arc["improvement"] >= 10),
                     "no_unstable_heldout": arc["heldout_after"]["n_unstable"] == 0,
                     "max_u_within_u_max": bool(arc["heldout_after"]["max_u"] is not None
                                               and arc["heldout_after"]["max_u"] <= U_MAX),
-                    "half_dt_within_10pct": bool(arc["half_dt_check"]["relative_change"] is not None
-                                                 and arc["half_dt_check"]["relative_change"] <= 0.1)},
+                    "tight_within_10pct": bool(arc["tight_check"]["relative_change"] is not None
+                                               and arc["tight_check"]["relative_change"] <= 0.1)},
         "arc": arc, "pid": pid,
         "tuned_arc_vs_tuned_pid": (pid["heldout_after"]["mean_rms_e"] / arc["heldout_after"]["mean_rms_e"]
                                    if arc["heldout_after"]["mean_rms_e"] else None),

@@ -32,8 +32,8 @@ def test_sample_cases_cover_the_uncertainty_set_and_keep_assumption_1(bounds):
     span = (theta.max(0) - theta.min(0)) / (np.asarray(bounds.theta_max) - np.asarray(bounds.theta_min))
     assert np.all(span > 0.9)
     assert np.all(np.asarray(bounds.contains(np.asarray(cases.theta_hat0))))
-    # |d~| + friction mismatch Fc/m <= delta_d, case by case
-    gap = np.asarray(cases.plant.Fc / cases.plant.m)
+    # |d~| + friction mismatch max(F_brk, Fc)/m <= delta_d, case by case
+    gap = np.asarray(cases.plant.friction_bound / cases.plant.m)
     assert np.all(np.asarray(cases.disturbance.bound) + gap <= float(bounds.delta_d) + 1e-12)
     # the mixed draw has all three kinds
     nonzero = np.sum(np.asarray(cases.disturbance.amplitude) != 0, axis=1)
@@ -82,7 +82,7 @@ def test_bad_input_is_refused_clearly():
     with pytest.raises(ValueError, match="chunk_size"):
         ej.run_batch(cases, "arc", t_final=T_FINAL, chunk_size=0)
     with pytest.raises(ValueError, match="fields"):
-        ej.run_batch(cases, "arc", t_final=T_FINAL, save_every=SAVE, fields=("e", "nonsense"))
+        ej.run_batch(cases, "arc", t_final=T_FINAL, save_dt=1e-3, fields=("e", "nonsense"))
 
 
 # ---------------------------------------------------------------- run_batch
@@ -95,11 +95,12 @@ def drift_cases():
 @pytest.fixture(scope="module")
 def batch_result(drift_cases):
     # chunk 2 over 3 cases: the last chunk is padded, and the padding must not leak
-    return ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE)
+    return ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE,
+                        solver="rk4")
 
 
 def _single(case, u_limit=0.03, **kw):
-    return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=T_FINAL, dt=SETUP.dt,
+    return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=T_FINAL, solver="rk4", dt=SETUP.dt,
                        theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
                        beta_drift=case.beta_drift, t_settle=T_SETTLE, u_limit=u_limit, **kw)
 
@@ -125,7 +126,8 @@ def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases
 
 def test_unrolled_rk4_stages_equal_the_stage_scan(batch_result, drift_cases):
     # the same arithmetic laid out differently by XLA: equal to round-off
-    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, stages="unrolled")
+    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, stages="unrolled",
+                       solver="rk4")
     for name in ej.CaseMetrics._fields:
         np.testing.assert_allclose(getattr(res.metrics, name), getattr(batch_result.metrics, name), rtol=1e-10,
                                    atol=1e-300, err_msg=name)
@@ -172,7 +174,7 @@ def test_drift_changes_the_true_plant(drift_cases):
 
 def test_unstable_cases_are_counted_never_dropped(drift_cases):
     # a tiny divergence threshold flags the cases whose transient error exceeds it
-    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_every=SAVE,
+    res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_dt=1e-3,
                        divergence_threshold=5e-3)
     flagged = np.asarray(res.metrics.diverged)
     assert np.array_equal(flagged, (res.metrics.status & int(ej.Status.DIVERGED)) != 0)
@@ -204,12 +206,17 @@ _SHARDED = textwrap.dedent("""
     import jax, numpy as np
     assert jax.local_device_count() == 2
     cases = ej.sample_cases(jax.random.key(5), 5)
-    kw = dict(t_final=0.01, chunk_size=4, save_every=50, fields=("e",))
-    both = ej.run_batch(cases, "arc", **kw)
-    one = ej.run_batch(cases, "arc", devices=jax.local_devices()[:1], **kw)
-    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / (np.abs(np.asarray(b)) + 1e-300)))
-               for a, b in zip(both.metrics[:-1] + (both.trajectories.e,), one.metrics[:-1] + (one.trajectories.e,)))
-    print(json.dumps({"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}))
+    out = {}
+    for solver, save in (("rk4", dict(save_every=50)), ("tsit5", dict(save_dt=1e-3))):
+        kw = dict(t_final=0.01, chunk_size=4, fields=("e",), solver=solver, **save)
+        both = ej.run_batch(cases, "arc", **kw)
+        one = ej.run_batch(cases, "arc", devices=jax.local_devices()[:1], **kw)
+        pairs = zip((both.metrics.rms_e, both.metrics.max_u, both.trajectories.e),
+                    (one.metrics.rms_e, one.metrics.max_u, one.trajectories.e))
+        diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / (np.abs(np.asarray(b)) + 1e-300)))
+                   for a, b in pairs)
+        out[solver] = {"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}
+    print(json.dumps(out))
 """)
 
 
@@ -218,7 +225,12 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     out = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["status_equal"] and result["diff"] <= 1e-13, result
+    # fixed steps: the same arithmetic, to round-off; adaptive steps: XLA's code for a
+    # 2-lane shard rounds differently from a 4-lane one, and a round-off change
+    # can flip the acceptance of a step whose error sits at the tolerance, so
+    # the runs agree to the solver's tolerance (rtol 1e-5), not to round-off
+    assert result["rk4"]["status_equal"] and result["rk4"]["diff"] <= 1e-13, result
+    assert result["tsit5"]["status_equal"] and result["tsit5"]["diff"] <= 1e-4, result
 
 
 def test_compilation_cache_stores_compiled_programs(tmp_path):
@@ -246,9 +258,14 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # central difference that straddles such a jump is not a derivative
     # (measured: 24 % off at h = 1e-5 on one start, exact at 1e-6), while AD
     # differentiates the piecewise-smooth map exactly.
+    # And a tight tolerance: AD differentiates the discrete solution along its
+    # own step sequence, while a central difference also sees the step sequence
+    # change with the point, an O(tolerance) discrepancy (measured: 1.4e-3
+    # relative at rtol 1e-5).
     smooth = ej.MATCHED._replace(plant_friction="tanh")
+    tight = dict(rtol=1e-10, atol=1e-10)
     st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
-                                  t_settle=T_SETTLE, scenario=smooth)
+                                  t_settle=T_SETTLE, scenario=smooth, **tight)
     # ARC and DRC on a controller axis, at the shapes the joint search below uses
     # ((2, 2, 6) for gradients, (2, 8, 6) for its random baseline), so that it
     # reuses these two compilations
@@ -272,7 +289,7 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
 
     # ARC and DRC searched together (one program, a controller axis) from the same starts
     found = ej.worst_case_search(key, ["arc", "drc"], setup=SETUP, scenario=smooth, t_final=T_FINAL,
-                                 t_settle=T_SETTLE, n_starts=2, n_iters=3, learning_rate=0.05)
+                                 t_settle=T_SETTLE, n_starts=2, n_iters=3, learning_rate=0.05, **tight)
     for i, c in enumerate(("arc", "drc")):
         np.testing.assert_allclose(found[c].history[0], value[i], rtol=1e-12)
     w = found["arc"]

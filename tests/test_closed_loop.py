@@ -18,7 +18,7 @@ def _admissible_cases(key, n, bounds, model):
     lo, hi = jnp.asarray(bounds.theta_min), jnp.asarray(bounds.theta_max)
     theta = lo + jax.random.uniform(k[0], (n, 3)) * (hi - lo)
     theta_hat0 = lo + jax.random.uniform(k[1], (n, 3)) * (hi - lo)
-    friction_gap = model.Fc * hi[0]  # |Fc (sgn - tanh)| / m <= Fc theta1max
+    friction_gap = model.friction_bound * hi[0]  # |F_plant - Fc tanh| / m <= max(F_brk, Fc) theta1max
     a = jax.random.uniform(k[2], (n,)) * (bounds.delta_d - friction_gap)
     omega = jax.random.uniform(k[3], (n,), minval=2.0, maxval=20.0)
     phase = jax.random.uniform(k[4], (n,), maxval=2 * jnp.pi)
@@ -41,7 +41,7 @@ def batch_sim(model, gains, bounds):
         if key not in cache:
             def one(theta, theta_hat0, dist, x0, config, g):
                 plant = _plant_from_theta(model, theta)
-                return ej.simulate(plant, model, g, bounds, REF, t_final=t_final, dt=dt, theta_hat0=theta_hat0,
+                return ej.simulate(plant, model, g, bounds, REF, t_final=t_final, solver="rk4", dt=dt, theta_hat0=theta_hat0,
                                    disturbance=dist, x0=x0, controller=config, save_every=save_every, **options)
             cache[key] = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None)))
         return cache[key]
@@ -52,7 +52,7 @@ def batch_sim(model, gains, bounds):
 def test_nominal_backstepping_with_exact_model_tracks_to_round_off(model, gains, bounds):
     d_n = 3.0
     theta = ej.theta_from_plant(model, d_n)
-    sol = ej.simulate(model, model, gains, bounds, REF, t_final=2.0, dt=1e-4, theta_hat0=theta,
+    sol = ej.simulate(model, model, gains, bounds, REF, t_final=2.0, solver="rk4", dt=1e-4, theta_hat0=theta,
                       disturbance=ej.ConstantDisturbance(d_n), controller="nominal", plant_friction="tanh",
                       save_every=10)
     assert int(sol.status) == 0

@@ -9,7 +9,8 @@ from scipy.integrate import solve_ivp
 import ehs_jax as ej
 
 REF = ej.sinusoid(0.05, 1.0)
-SHORT = dict(t_final=0.02, dt=2e-5)
+# the fixed-step engine: these tests are about the loop, not the integrator (see test_engine)
+SHORT = dict(t_final=0.02, solver="rk4", dt=2e-5)
 
 
 def _sim(model, gains, bounds, plant=None, **kw):
@@ -109,7 +110,7 @@ def test_full_valve_and_pid(model, gains, bounds):
     theory = _sim(model, gains, bounds, valve="full", t_final=0.1, save_every=50)
     assert np.all(np.isfinite(np.asarray(theory.x)))
     pid = ej.simulate(model, model, ej.PIDGains(), None, REF, theta_hat0=ej.theta_from_plant(model),
-                      controller="pid", t_final=0.1, dt=2e-5, save_every=50)
+                      controller="pid", t_final=0.1, solver="rk4", dt=2e-5, save_every=50)
     assert bool(pid.ok) and bool(jnp.all(jnp.isnan(pid.V4)))
     np.testing.assert_allclose(pid.e, pid.e1)  # PID tracks x_Ld directly
 
@@ -119,13 +120,13 @@ def test_unstable_and_pressure_limit_are_flagged_per_case(model, gains, bounds):
     stiff = ej.replace(gains, eps2=1.0, eps3=1e16, eps4=1e-6)
 
     def run(eps4):
-        return ej.simulate(model, model, ej.replace(stiff, eps4=eps4), bounds, REF, t_final=0.05, dt=2e-5,
+        return ej.simulate(model, model, ej.replace(stiff, eps4=eps4), bounds, REF, t_final=0.05, solver="rk4", dt=2e-5,
                            theta_hat0=ej.theta_from_plant(model), x0=jnp.array([0.01, 0.0, 1e5, 0.0]),
                            save_every=25).status
 
     status = jax.vmap(run)(jnp.array([1e-6, 1e-3]))
     assert int(status[0]) & ej.Status.DIVERGED and int(status[1]) == 0
-    kw = dict(t_final=0.05, dt=2e-5, theta_hat0=ej.theta_from_plant(model), x0=jnp.array([0.01, 0.0, 1e5, 0.0]),
+    kw = dict(t_final=0.05, solver="rk4", dt=2e-5, theta_hat0=ej.theta_from_plant(model), x0=jnp.array([0.01, 0.0, 1e5, 0.0]),
               save_every=25)
     with pytest.raises(ValueError, match="too large for RK4"):  # concrete inputs: caught before running
         ej.simulate(model, model, stiff, bounds, REF, **kw)
@@ -138,9 +139,9 @@ def test_unstable_and_pressure_limit_are_flagged_per_case(model, gains, bounds):
 def test_bad_configuration_raises(model, gains, bounds):
     th = ej.theta_from_plant(model)
     with pytest.raises(ValueError, match="too large for RK4"):
-        ej.simulate(model, model, gains, bounds, REF, t_final=1.0, dt=0.05, theta_hat0=th)
+        ej.simulate(model, model, gains, bounds, REF, t_final=1.0, solver="rk4", dt=0.05, theta_hat0=th)
     with pytest.raises(ValueError, match="multiple of dt"):
-        ej.simulate(model, model, gains, bounds, REF, t_final=0.0101, dt=2e-5 * 7, theta_hat0=th)
+        ej.simulate(model, model, gains, bounds, REF, t_final=0.0101, solver="rk4", dt=2e-5 * 7, theta_hat0=th)
     with pytest.raises(ValueError, match="dt"):
         ej.simulate(model, model, gains, bounds, REF, t_final=1.0, dt=-1e-5, theta_hat0=th)
     with pytest.raises(ValueError, match="controller"):

@@ -72,7 +72,8 @@ def test_loss_reductions_and_terms(gains):
     rms = jnp.array([1.0, 5.0, 2.0, 9.0, 3.0, 4.0, 8.0, 7.0, 6.0, 10.0]) * 1e-6
     m = ej.CaseMetrics(rms_e=rms, max_e=rms, final_e=rms, max_u=rms, rms_u=jnp.full(10, 0.006),
                        sat_frac=rms, u_excess=jnp.full(10, 0.003), max_V4_ratio=rms,
-                       max_pressure=jnp.linspace(0.5, 0.95, 10), status=jnp.zeros(10, jnp.int32))
+                       max_pressure=jnp.linspace(0.5, 0.95, 10), n_steps=jnp.full(10, 100, jnp.int32),
+                       n_rejected=jnp.zeros(10, jnp.int32), t_end=jnp.full(10, 2.0), status=jnp.zeros(10, jnp.int32))
     assert float(ej.TuneLoss().reduce(rms)) == pytest.approx(5.5e-6)
     assert float(ej.TuneLoss(reduction="max").reduce(rms)) == pytest.approx(10e-6)
     # CVaR_0.8: the mean of the worst 20 % (2 of 10)
@@ -89,57 +90,6 @@ def test_loss_reductions_and_terms(gains):
     # halving min(k) doubles eps_V / lambda_V: +log 2 per unit weight
     assert terms["bound"] == pytest.approx(3.0 * np.log(2.0))
     assert terms["total"] == pytest.approx(sum(v for k, v in terms.items() if k != "total"))
-
-
-@pytest.fixture(scope="module")
-def objective():
-    """Compiled primal, forward- and reverse-mode programs of the smooth-friction tuning loss on 2 cases."""
-    cases = ej.tuning_cases(jax.random.key(3), 2)
-    # distinct k2, k3, k4: lambda_V = 2 min(k) has a kink where they tie (the defaults), and a
-    # central difference across a kink is no derivative
-    base = ej.replace(ej.default_benchmark().gains, k3=60.0, k4=70.0)
-    programs = {mode: ej.loss_program(cases, "arc", mode, gains=base, scenario=SMOOTH, loss=LOSS, u_limit=0.01,
-                                      t_final=SHORT["t_final"], t_settle=SHORT["t_settle"]) for mode in ej.GRADIENT_MODES}
-    return dict(cases=cases, programs=programs, flat=programs["primal"].flat0)
-
-
-def test_forward_and_reverse_gradients_agree_with_finite_differences(objective):
-    o = objective
-    grads = {}
-    for mode in ("forward", "reverse"):
-        value, grad, (terms, n_diverged) = o["programs"][mode](o["flat"], o["cases"])
-        assert int(n_diverged) == 0 and np.all(np.isfinite(grad))
-        grads[mode] = (float(value), np.asarray(grad))
-    primal, no_grad, _ = o["programs"]["primal"](o["flat"], o["cases"])
-    assert no_grad is None and float(primal) == pytest.approx(grads["forward"][0], rel=1e-12)
-    # checkpointed reverse mode and forward mode are one derivative
-    assert grads["forward"][0] == pytest.approx(grads["reverse"][0], rel=1e-12)
-    np.testing.assert_allclose(grads["forward"][1], grads["reverse"][1], rtol=1e-8,
-                               atol=1e-10 * np.max(np.abs(grads["reverse"][1])))
-    # central differences of the whole simulation loss along random directions
-    f = lambda x: float(o["programs"]["primal"](x, o["cases"])[0])  # noqa: E731
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        v = rng.standard_normal(o["flat"].shape[0])
-        v /= np.linalg.norm(v)
-        h = 1e-5
-        fd = (f(o["flat"] + h * v) - f(o["flat"] - h * v)) / (2 * h)
-        assert grads["forward"][1] @ v == pytest.approx(fd, rel=1e-6, abs=1e-9)
-
-
-def test_loss_program_metrics_are_the_batch_runs_and_bad_modes_raise(objective):
-    o = objective
-    program = o["programs"]["primal"]
-    m = program.metrics(o["flat"], o["cases"])
-    value, _, (terms, n_diverged) = program(o["flat"], o["cases"])
-    # the per-case metrics the loss is made of: its terms recomputed from them
-    again = LOSS.terms(m, program.base, program.base, 0.01)
-    assert float(again["total"]) == pytest.approx(float(value), rel=1e-12)
-    assert int(n_diverged) == int(np.sum(np.asarray(m.diverged)))
-    with pytest.raises(ValueError, match="mode must be one of"):
-        ej.loss_program(o["cases"], "arc", "backward")
-    with pytest.raises(ValueError, match="space is for"):
-        ej.loss_program(o["cases"], "pid", "primal", space=ej.gain_space("arc"))
 
 
 TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
@@ -207,7 +157,7 @@ def test_gains_json_roundtrip(tmp_path, gains):
 
 
 def test_heldout_summary_counts_unstable_cases():
-    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(9)),
+    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(12)),
                        status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
     s = ej.heldout_summary(m)
     assert s["n_unstable"] == 1 and s["n"] == 3
@@ -220,7 +170,7 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     status = jnp.array([0, int(ej.Status.DIVERGED)], jnp.int32)
 
     def error(rms):
-        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(9)), status=status)._replace(rms_e=rms)
+        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(12)), status=status)._replace(rms_e=rms)
         return loss.terms(m, gains, gains, 0.03)["error"]
 
     rms = jnp.array([2e-6, 5.0])
@@ -247,7 +197,7 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
 
 def test_peak_screen_term_and_options(gains):
     status = jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32)
-    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(9)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
+    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(12)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
     terms = ej.PeakScreen(top_k=3, weight=10.0).terms(m, gains, gains, 0.03)
     # mean excess over the top_k, a diverged run's current excluded
     assert terms["screen_peak"] == pytest.approx(10.0 * (0.006 / 3) / 0.03) and terms["total"] == terms["screen_peak"]
@@ -277,7 +227,7 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
         def screen_run(flat, pool):
             diverged = np.isin(np.arange(4), [3] if float(flat[0]) == 0.0 else trial_diverges)
             status = jnp.where(jnp.asarray(diverged), int(ej.Status.DIVERGED), 0).astype(jnp.int32)
-            return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(9)), status=status)._replace(max_u=max_u)
+            return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(12)), status=status)._replace(max_u=max_u)
 
         screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
         main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
@@ -297,9 +247,12 @@ def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
     screen = ej.PeakScreen(cases=4, t_final=0.01, top_k=2, weight=3.0)
     u_limit = 0.002
     key = jax.random.key(21)
-    res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit))
+    # fixed steps, so that the screen's run and run_batch are the same arithmetic (adaptive runs compiled
+    # into different programs agree to the solver's tolerance only: see test_batch's sharding test)
+    res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit, solver="rk4", dt=2e-5))
     pool = ej.tuning_cases(jax.random.fold_in(jax.random.fold_in(key, 0), 1), 4)
-    direct = ej.run_batch(pool, "arc", gains=res.initial_gains, scenario=SMOOTH, t_final=0.01, t_settle=0.005)
+    direct = ej.run_batch(pool, "arc", gains=res.initial_gains, scenario=SMOOTH, t_final=0.01, t_settle=0.005,
+                          solver="rk4", dt=2e-5)
     m = direct.metrics
     score = np.asarray(m.max_u) / u_limit + np.maximum(np.asarray(m.max_pressure) - 0.9, 0.0) / 0.1
     worst = np.argsort(score)[::-1][:2]

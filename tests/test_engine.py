@@ -1,0 +1,193 @@
+"""The integration engine: adaptive diffrax solves against independent references, exact metrics,
+step statistics and statuses, sampled-data control, the fixed-step engine's reproducibility, bad input."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import simpson
+
+import ehs_jax as ej
+
+BENCH = ej.default_benchmark()
+T, SETTLE = 0.02, 0.0123  # t_settle off any grid: it must be a step boundary of its own
+
+
+def _sim(**kw):
+    b = BENCH
+    opts = dict(t_final=T, theta_hat0=b.theta_hat0, disturbance=b.disturbance, t_settle=SETTLE, u_limit=0.03)
+    return ej.simulate(b.plant, b.model, b.gains, b.bounds, b.ref, **{**opts, **kw})
+
+
+@pytest.fixture(scope="module")
+def dense():
+    """The default engine, saved on a dense grid, and a tight Dopri8 reference on the same grid."""
+    # a 1 us grid with t_settle on it: [0, t_settle] and [t_settle, T], each an odd count for Simpson
+    ts = np.concatenate([np.linspace(0.0, SETTLE, 12301), np.linspace(SETTLE, T, 7701)[1:]])
+    return _sim(ts=ts), _sim(ts=ts, solver="dopri8", rtol=1e-11, atol=1e-11), ts
+
+
+def test_default_engine_matches_a_tight_reference(dense):
+    sol, ref, _ = dense
+    assert int(sol.status) == 0 and int(ref.status) == 0
+    m, r = sol.metrics, ref.metrics
+    # the accuracy the defaults are chosen for (experiments/convergence.py measures it on 64 cases)
+    for name in ("rms_e", "max_e", "rms_u", "max_u", "final_e"):
+        assert abs(float(getattr(m, name)) / float(getattr(r, name)) - 1) < 1e-3, name
+    # the state in units of its typical magnitudes (ej.STATE_SCALES): the global error is a few
+    # hundred times the local tolerance (measured: 1.6e-4 at rtol = atol = 1e-5)
+    scale = np.array([1e-2, 1e-1, 1e6, 2e-5])
+    np.testing.assert_allclose(np.asarray(sol.x) / scale, np.asarray(ref.x) / scale, rtol=0, atol=1e-3)
+    # step statistics: far fewer steps than the fixed RK4's 1000 over 0.02 s
+    assert 0 < int(m.n_steps) < 1000 and int(m.n_rejected) >= 0 and float(m.t_end) == pytest.approx(T)
+    assert int(r.n_steps) > int(m.n_steps)
+
+
+def test_quadrature_metrics_equal_an_independent_reduction_of_the_dense_solution(dense):
+    _, ref, ts = dense
+    m = ref.metrics
+    e, u = np.asarray(ref.e), np.asarray(ref.u)
+    late = ts >= SETTLE
+    head, tail = slice(0, 12301), slice(12300, None)
+
+    def integral(f, part):
+        return simpson(f[part], x=ts[part])
+
+    np.testing.assert_allclose(m.rms_e, np.sqrt(integral(e ** 2, tail) / (T - SETTLE)), rtol=1e-9)
+    # u has a start-up spike of ~10 us, which Simpson on the 1 us grid resolves to ~1e-7 (measured 2e-7)
+    np.testing.assert_allclose(m.rms_u, np.sqrt((integral(u ** 2, head) + integral(u ** 2, tail)) / T), rtol=1e-6)
+    # maxima over accepted steps, peaks refined: within the dense grid's own sampling error of its max
+    for got, want in ((m.max_u, np.max(np.abs(u))), (m.max_e, np.max(np.abs(e[late])))):
+        assert abs(float(got) / want - 1) < 1e-6, (float(got), want)
+    # V4 / bound is sampled at the step ends, unrefined: never above the function's values, below its
+    # peak by O(h^2) (measured: 6.4e-4 here, at Dopri8's ~30 us steps)
+    ratio = np.max(np.asarray(ref.V4)[1:] / np.asarray(ref.V4_bound)[1:])
+    assert ratio * (1 - 2e-3) <= float(m.max_V4_ratio) <= ratio * (1 + 1e-9)
+    # likewise sampled at step ends (measured: 6.4e-6 below the dense grid's max)
+    pressure = np.max(np.abs(np.asarray(ref.x)[:, 2])) / float(BENCH.plant.Ps)
+    assert pressure * (1 - 1e-4) <= float(m.max_pressure) <= pressure * (1 + 1e-9)
+
+
+def test_saturation_time_fraction_is_the_measure_of_the_time_over_the_limit(dense):
+    _, ref, ts = dense
+    u = np.abs(np.asarray(ref.u))
+    limit = 0.5 * float(np.max(u))
+    sol = _sim(ts=ts, solver="dopri8", rtol=1e-11, atol=1e-11, u_limit=limit)
+    m = sol.metrics
+    over = (u >= limit).astype(float)
+    assert 0 < over.mean() < 1
+    # the indicator is discontinuous: the solver's quadrature of it is exact but for the step that
+    # holds a crossing, where it is off by up to that step's length: |error| <= crossings x h / T
+    crossings = int(np.sum(np.diff(over) != 0))
+    h_max = T / int(m.n_steps) * 4  # a generous bound on the steps near a crossing
+    assert 0 < crossings < 50
+    assert abs(float(m.sat_frac) - np.trapezoid(over, ts) / T) <= crossings * h_max / T
+    np.testing.assert_allclose(m.u_excess, np.sqrt(np.trapezoid(np.maximum(u - limit, 0.0) ** 2, ts) / T), rtol=1e-5)
+
+
+def test_a_step_budget_is_its_own_status_and_divergence_another():
+    short = _sim(max_steps=20, ts=[0.0, T])
+    m = short.metrics
+    assert int(m.status) == int(ej.Status.MAX_STEPS) and bool(m.failed) and not bool(m.diverged)
+    assert 0 < float(m.t_end) < T and int(m.n_steps) + int(m.n_rejected) == 20
+    assert np.all(np.isfinite(np.asarray(short.x)))  # rows after the end hold the last state
+    tight = _sim(divergence_threshold=1e-4, ts=[0.0, T])
+    assert int(tight.status) & int(ej.Status.DIVERGED) and float(tight.metrics.t_end) < T
+    assert not int(tight.status) & int(ej.Status.MAX_STEPS)
+
+
+def test_vmap_simulate_equals_run_batch():
+    cases = ej.sample_cases(jax.random.key(9), 3)
+    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, chunk_size=3)
+    b = BENCH
+
+    def one(case):
+        return ej.simulate(case.plant, b.model, b.gains, b.bounds, b.ref, t_final=T, t_settle=SETTLE, u_limit=0.03,
+                           theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0, ts=[T]).metrics
+
+    m = jax.jit(jax.vmap(one))(cases)
+    np.testing.assert_array_equal(m.status, res.metrics.status)
+    for name in ("rms_e", "max_u", "rms_u", "max_V4_ratio", "max_pressure"):
+        # one program each: equal to the solver's tolerance (round-off can flip a step's acceptance)
+        np.testing.assert_allclose(getattr(m, name), getattr(res.metrics, name), rtol=1e-4, err_msg=name)
+    s = res.summary()
+    assert s["n"] == 3 and s["max_steps"] == 0 and s["unstable"] == 0
+
+
+def test_sampled_data_control_integrates_the_plant_adaptively_between_instants():
+    kw = dict(control_dt=2e-4, save_every=5)
+    adaptive = _sim(**kw)
+    fixed = _sim(solver="rk4", dt=2e-5, **kw)
+    assert bool(adaptive.ok) and bool(fixed.ok)
+    np.testing.assert_allclose(adaptive.t, fixed.t)
+    # the same law, xi, theta_hat and filter updates at the same instants: the engines differ by their
+    # plant integration errors only.  Against Tsit5 at rtol 1e-11 (measured): e to 1.3e-10 m (RK4) and
+    # 1.2e-11 m (default); u, whose robust feedback magnifies state errors, to 1.2e-3 (RK4) and
+    # 1.1e-4 (default) of max |u|
+    assert float(jnp.max(jnp.abs(adaptive.e - fixed.e))) < 1e-6 * float(jnp.max(jnp.abs(fixed.e)))
+    np.testing.assert_allclose(adaptive.u, fixed.u, rtol=0, atol=2e-3 * float(jnp.max(jnp.abs(fixed.u))))
+    # theta_hat integrates the same sensitive terms: RK4's error there is 2e-5 of theta_hat2 (measured)
+    np.testing.assert_allclose(adaptive.theta_hat, fixed.theta_hat, rtol=1e-4)
+    assert int(adaptive.metrics.n_steps) > 0 and int(fixed.metrics.n_steps) == 1000
+
+
+def test_reverse_mode_through_the_adaptive_solve_equals_forward_mode():
+    b = BENCH
+
+    def rms(k2, adjoint="reverse"):
+        g = ej.replace(b.gains, k2=k2)
+        return ej.simulate(b.plant, b.model, g, b.bounds, b.ref, t_final=T, t_settle=SETTLE, adjoint=adjoint,
+                           theta_hat0=b.theta_hat0, disturbance=b.disturbance, ts=[T]).metrics.rms_e
+
+    rev = jax.jit(jax.grad(rms))(60.0)
+    fwd = jax.jit(jax.jacfwd(lambda k2: rms(k2, adjoint="forward")))(60.0)
+    assert np.isfinite(float(rev)) and float(rev) != 0.0
+    np.testing.assert_allclose(rev, fwd, rtol=1e-9)
+
+
+def test_fixed_step_rk4_reproduces_the_first_versions_committed_comparison():
+    # results/compare/compare.json of the first version (RK4 at 2e-5 s, Coulomb friction, metrics
+    # from every 50th step), kept as tests/data/compare_rk4_v1.json
+    old = json.loads((Path(__file__).parent / "data" / "compare_rk4_v1.json").read_text())
+    res = ej.compare_controllers(solver="rk4", dt=old["dt"], plant_friction="coulomb", save_dt=1e-3,
+                                 controllers=("arc", "pid"))
+    for name, (sol, _) in res.items():
+        late = sol.t >= old["t_settle"]
+        got = {"rms_e": ej.rms(sol.e, sol.t, old["t_settle"]), "max_e": jnp.max(jnp.where(late, jnp.abs(sol.e), 0)),
+               "max_e1": jnp.max(jnp.abs(sol.e1)), "max_u": jnp.max(jnp.abs(sol.u)), "status": sol.status}
+        for key, want in old["controllers"][name].items():
+            np.testing.assert_allclose(float(got[key]), want, rtol=1e-9, err_msg=(name, key))
+
+
+def test_bad_numerics_are_refused_before_anything_runs():
+    with pytest.raises(ValueError, match="solver must be one of"):
+        _sim(solver="euler")
+    with pytest.raises(ValueError, match="rtol"):
+        _sim(rtol=0.0)
+    with pytest.raises(ValueError, match="atol"):
+        _sim(atol=-1e-6)
+    with pytest.raises(ValueError, match="needs dt"):
+        _sim(solver="rk4")
+    with pytest.raises(ValueError, match="multiple of dt"):
+        _sim(solver="rk4", dt=3e-5 * 1.1)
+    with pytest.raises(ValueError, match="cannot cover the horizon"):
+        _sim(dt=1e-7, max_steps=1000)
+    with pytest.raises(ValueError, match="max_steps"):
+        _sim(max_steps=0)
+    with pytest.raises(ValueError, match="adjoint"):
+        _sim(adjoint="sideways")
+    with pytest.raises(ValueError, match="coulomb"):
+        _sim(plant_friction="coulomb")
+    with pytest.raises(ValueError, match="save_every"):
+        _sim(save_every=10)
+    with pytest.raises(ValueError, match="ts must be"):
+        _sim(ts=[0.0, 2 * T])
+    with pytest.raises(ValueError, match="noise"):
+        _sim(noise_std=[1e-6, 0, 0, 0], noise_key=jax.random.key(0))
+    with pytest.raises(ValueError, match="t_settle"):
+        _sim(t_settle=T)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        ej.run_batch(ej.sample_cases(jax.random.key(0), 2), "arc", t_final=T, solver="rk45")
