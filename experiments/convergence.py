@@ -39,7 +39,7 @@ from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
 ENGINES = {
     **{f"rk4 dt={dt:g}": dict(solver="rk4", dt=dt, stages="unrolled") for dt in (2e-5, 1e-5, 5e-6)},
-    **{f"tsit5 rtol={r:g}": dict(solver="tsit5", rtol=r, atol=r) for r in (1e-4, 1e-5, 1e-6, 1e-7)},
+    **{f"tsit5 rtol={r:g}": dict(solver="tsit5", rtol=r, atol=r) for r in (1e-4, 1e-5, 1e-6, 3e-7, 1e-7)},
     **{f"dopri5 rtol={r:g}": dict(solver="dopri5", rtol=r, atol=r) for r in (1e-5, 1e-6)},
 }
 METRICS = ("rms_e", "max_u")

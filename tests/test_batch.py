@@ -207,7 +207,9 @@ _SHARDED = textwrap.dedent("""
     assert jax.local_device_count() == 2
     cases = ej.sample_cases(jax.random.key(5), 5)
     out = {}
-    for solver, save in (("rk4", dict(save_every=50)), ("tsit5", dict(save_dt=1e-3))):
+    # fixed steps: the same arithmetic sharded or not, so equal to round-off (adaptive runs compiled
+    # into different programs agree to their tolerance only: test_engine's vmap test)
+    for solver, save in (("rk4", dict(save_every=50)),):
         kw = dict(t_final=0.01, chunk_size=4, fields=("e",), solver=solver, **save)
         both = ej.run_batch(cases, "arc", **kw)
         one = ej.run_batch(cases, "arc", devices=jax.local_devices()[:1], **kw)
@@ -225,12 +227,7 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     out = subprocess.run([sys.executable, "-c", _SHARDED], capture_output=True, text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    # fixed steps: the same arithmetic, to round-off; adaptive steps: XLA's code for a
-    # 2-lane shard rounds differently from a 4-lane one, and a round-off change
-    # can flip the acceptance of a step whose error sits at the tolerance, so
-    # the runs agree to the solver's tolerance (rtol 1e-5), not to round-off
     assert result["rk4"]["status_equal"] and result["rk4"]["diff"] <= 1e-13, result
-    assert result["tsit5"]["status_equal"] and result["tsit5"]["diff"] <= 1e-4, result
 
 
 def test_compilation_cache_stores_compiled_programs(tmp_path):
@@ -258,12 +255,11 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # central difference that straddles such a jump is not a derivative
     # (measured: 24 % off at h = 1e-5 on one start, exact at 1e-6), while AD
     # differentiates the piecewise-smooth map exactly.
-    # And a tight tolerance: AD differentiates the discrete solution along its
-    # own step sequence, while a central difference also sees the step sequence
-    # change with the point, an O(tolerance) discrepancy (measured: 1.4e-3
-    # relative at rtol 1e-5).
+    # And fixed steps: an adaptive solve's step sequence changes with the point,
+    # so finite differences of it are noise below ~tolerance / h (see
+    # test_gradients, which checks the adaptive derivative another way).
     smooth = ej.MATCHED._replace(plant_friction="tanh")
-    tight = dict(rtol=1e-10, atol=1e-10)
+    tight = dict(solver="rk4", dt=2e-5)
     st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
                                   t_settle=T_SETTLE, scenario=smooth, **tight)
     # ARC and DRC on a controller axis, at the shapes the joint search below uses

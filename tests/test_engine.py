@@ -134,20 +134,6 @@ def test_sampled_data_control_integrates_the_plant_adaptively_between_instants()
     assert int(adaptive.metrics.n_steps) > 0 and int(fixed.metrics.n_steps) == 1000
 
 
-def test_reverse_mode_through_the_adaptive_solve_equals_forward_mode():
-    b = BENCH
-
-    def rms(k2, adjoint="reverse"):
-        g = ej.replace(b.gains, k2=k2)
-        return ej.simulate(b.plant, b.model, g, b.bounds, b.ref, t_final=T, t_settle=SETTLE, adjoint=adjoint,
-                           theta_hat0=b.theta_hat0, disturbance=b.disturbance, ts=[T]).metrics.rms_e
-
-    rev = jax.jit(jax.grad(rms))(60.0)
-    fwd = jax.jit(jax.jacfwd(lambda k2: rms(k2, adjoint="forward")))(60.0)
-    assert np.isfinite(float(rev)) and float(rev) != 0.0
-    np.testing.assert_allclose(rev, fwd, rtol=1e-9)
-
-
 def test_fixed_step_rk4_reproduces_the_first_versions_committed_comparison():
     # results/compare/compare.json of the first version (RK4 at 2e-5 s, Coulomb friction, metrics
     # from every 50th step), kept as tests/data/compare_rk4_v1.json

@@ -70,9 +70,13 @@ def test_closed_loop_matches_scipy_dop853(model, gains, bounds):
                     method="DOP853", rtol=1e-11, atol=1e-14 * (np.abs(np.asarray(ode.y0)) + 1e-3), max_step=1e-4)
     assert ref.success
     x_ref = np.asarray(ode.physical(jnp.asarray(ref.y[:, -1])))
-    sol = ej.simulate(plant, model, gains, bounds, REF, t_final=T, dt=1e-5, save_every=5000, **kw)
     scale = np.array([1e-2, 1e-1, 1e6, 1e-4])
-    np.testing.assert_allclose(np.asarray(sol.x[-1]) / scale, x_ref / scale, rtol=0, atol=1e-7)
+    fixed = ej.simulate(plant, model, gains, bounds, REF, t_final=T, solver="rk4", dt=1e-5, save_every=5000, **kw)
+    np.testing.assert_allclose(np.asarray(fixed.x[-1]) / scale, x_ref / scale, rtol=0, atol=1e-7)
+    # the default engine at its tolerance, and tight
+    for tol, atol in ((ej.DEFAULT_RTOL, 1e-4), (1e-10, 1e-8)):
+        sol = ej.simulate(plant, model, gains, bounds, REF, t_final=T, ts=[T], rtol=tol, atol=tol, **kw)
+        np.testing.assert_allclose(np.asarray(sol.x[-1]) / scale, x_ref / scale, rtol=0, atol=atol)
 
 
 def test_sampled_data_converges_to_continuous_and_noise_saturation(model, gains, bounds):

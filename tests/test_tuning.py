@@ -92,7 +92,9 @@ def test_loss_reductions_and_terms(gains):
     assert terms["total"] == pytest.approx(sum(v for k, v in terms.items() if k != "total"))
 
 
-TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, **SHORT)
+# the tuning machinery (steps, rejection, resume, back-off) on the fixed-step engine, whose compiles are
+# ~3x shorter; the adaptive engine's loss and gradients are test_gradients'
+TUNE = dict(scenario=SMOOTH, loss=LOSS, progress=False, solver="rk4", dt=2e-5, **SHORT)
 TUNE_PID = dict(TUNE, loss=LOSS._replace(bound=0.0))  # PID has no Theorem 1 bound
 
 
@@ -249,7 +251,7 @@ def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
     key = jax.random.key(21)
     # fixed steps, so that the screen's run and run_batch are the same arithmetic (adaptive runs compiled
     # into different programs agree to the solver's tolerance only: see test_batch's sharding test)
-    res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit, solver="rk4", dt=2e-5))
+    res = ej.tune(key, "arc", n_steps=1, screen=screen, **dict(TUNE, u_limit=u_limit))
     pool = ej.tuning_cases(jax.random.fold_in(jax.random.fold_in(key, 0), 1), 4)
     direct = ej.run_batch(pool, "arc", gains=res.initial_gains, scenario=SMOOTH, t_final=0.01, t_settle=0.005,
                           solver="rk4", dt=2e-5)
@@ -265,7 +267,7 @@ def test_peak_screen_adds_the_worst_screened_peaks_of_a_fresh_pool():
 def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     res = ej.tune(jax.random.key(7), "arc", n_steps=2, learning_rate=0.05, **TUNE)
     val = ej.tuning_cases(jax.random.key(8), 2)
-    kw = dict(scenario=SMOOTH, t_final=SHORT["t_final"], t_settle=SHORT["t_settle"])
+    kw = dict(scenario=SMOOTH, t_final=SHORT["t_final"], t_settle=SHORT["t_settle"], solver="rk4", dt=2e-5)
     # nothing binds: the tuned point itself is kept
     keep = ej.back_off(res, val, fractions=(1.0, 0.5), u_limit=1.0, **kw)
     assert keep.fraction == 1.0 and len(keep.tried) == 1
