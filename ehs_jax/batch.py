@@ -89,6 +89,8 @@ class BatchResult(NamedTuple):
     trajectories: a :class:`~ehs_jax.Solution` with a leading case axis
       (only the requested fields; the others are None), or None.
     controller, scenario: what ran.  wall_s: wall-clock time of the run [s].
+    order: (n,) the case indices in the order they ran (chunk by chunk),
+      when a :class:`~ehs_jax.Pilot` reordered them; else None.
     """
 
     controller: str
@@ -96,6 +98,7 @@ class BatchResult(NamedTuple):
     metrics: CaseMetrics
     trajectories: Solution | None
     wall_s: float
+    order: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -281,6 +284,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       ValueError: empty batch, leaves of different lengths, or a bad option.
     """
     n = case_count(cases)
+    if group is not None and not isinstance(group, Pilot):
+        raise ValueError(f"group must be an ehs_jax.Pilot or None, got {group!r}")
+    if group is not None:
+        group.validate()
     if u_limit is None:
         u_limit = scenario.u_max if scenario.u_max is not None else 0.03
     st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
@@ -296,20 +303,21 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     name = controller if isinstance(controller, str) else repr(controller)
 
     start = time.perf_counter()
-    order = np.arange(n)
+    order = None
     if group is not None and st.solver.adaptive and st.n_sub == 0 and len(index) > 1:
-        pilot, _ = _run_chunks(group.validate().static(st), init, dyn, cases, index, shard, None)
+        pilot, _ = _run_chunks(group.static(st), init, dyn, cases, index, shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
         index = [order[i] for i in index]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
     metrics, record = _run_chunks(st, init, dyn, cases, index, shard, bar)
     bar.close()
-    back = np.argsort(order)  # the inverse permutation: results in the cases' own order
-    metrics = jax.tree_util.tree_map(lambda a: a[back], metrics)
-    if record is not None:
-        record = jax.tree_util.tree_map(lambda a: a[back], record)
+    if order is not None:
+        back = np.argsort(order)  # the inverse permutation: results in the cases' own order
+        metrics = jax.tree_util.tree_map(lambda a: a[back], metrics)
+        if record is not None:
+            record = jax.tree_util.tree_map(lambda a: a[back], record)
     trajectories = None if record is None else _solution(st, dyn, metrics, record)
-    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start)
+    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start, order)
 
 
 def _run_chunks(st, init, dyn, cases, index, shard, bar):

@@ -32,8 +32,12 @@ SOLVERS = ("tsit5", "dopri5", "dopri8", "kvaerno5", "rk4")
 """Solver names: four diffrax solvers under error control, and the fixed-step RK4."""
 
 DEFAULT_SOLVER = "tsit5"
-DEFAULT_RTOL = 1e-5
-DEFAULT_ATOL = 1e-5
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-6
+"""The default engine: Tsit5 at rtol = atol = 1e-6, the loosest tolerance at
+which rms_e lies within 1e-3 of a Dopri8 reference on both benchmarks of
+``experiments/convergence.py`` (64 cases each; rtol 1e-5 is 1.9e-3 off on the
+tuned-gains batch).  See ``results/convergence/convergence.json``."""
 DEFAULT_MAX_STEPS = 100_000
 DEFAULT_DT0 = 1e-6
 """The initial step [s] of an adaptive run when dt is None.  The PI controller

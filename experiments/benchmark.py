@@ -72,6 +72,8 @@ SIZES = {
     "gradient_memory": ((1024, 50_000), None),
     "diffrax": ((1024, 0.05), (64, 0.01)),
     "scipy": ((3, 0.05), (1, 0.005)),
+    # the engine comparison: (matched cases, tuning cases, t_final [s])
+    "engine": ((4096, 64, 2.0), (16, 4, 0.01)),
 }
 
 
@@ -329,6 +331,53 @@ def peer_scipy(n_cases: int, t_final: float) -> dict:
     return out
 
 
+def _step_stats(m, chunks) -> dict:
+    """Steps per case (mean, max) and lockstep efficiency: mean over chunks of mean/max steps."""
+    total = np.asarray(m.n_steps, np.int64) + np.asarray(m.n_rejected, np.int64)
+    eff = [total[c].mean() / max(total[c].max(), 1) for c in chunks]
+    return {"steps_mean": float(total.mean()), "steps_max": int(total.max()), "lockstep_efficiency": float(np.mean(eff))}
+
+
+def engine(n_matched: int, n_tuning: int, t_final: float, chunk: int = 1024) -> dict:
+    """The default engine against solver="rk4", dt=2e-5 on the same cases in this process.
+
+    The matched robustness batch (default gains, ej.MATCHED) with and without
+    the Pilot grouping, and one tuning step (the loss and its forward- and
+    reverse-mode gradient over n_tuning cases with the committed tuned gains).
+    Each timed call follows a call that compiled it.
+    """
+    fixed = dict(solver="rk4", dt=2e-5, stages="unrolled")
+    cases = ej.sample_cases(jax.random.key(0), n_matched)
+    warm = cases.take(np.arange(min(n_matched, 2 * chunk)))
+    out = {"matched": {"cases": n_matched, "t_final": t_final, "chunk": chunk}}
+    for name, kw in (("rk4", fixed), ("default", {}), ("default_ungrouped", dict(group=None))):
+        run = lambda c, kw=kw: ej.run_batch(c, "arc", t_final=t_final, chunk_size=chunk, **kw)  # noqa: E731
+        run(warm)
+        res = run(cases)
+        order = np.arange(n_matched) if res.order is None else res.order
+        chunks = [order[i:i + chunk] for i in range(0, n_matched, chunk)]
+        out["matched"][name] = {"wall_s": res.wall_s, "case_seconds_per_wall_s": n_matched * t_final / res.wall_s,
+                                **_step_stats(res.metrics, chunks), "n_failed": int(np.sum(res.metrics.failed))}
+        print(f"engine, matched {n_matched} x {t_final:g} s, {name}: {res.wall_s:.1f} s, "
+              f"{out['matched'][name]['steps_mean']:.0f} steps mean, lockstep "
+              f"{out['matched'][name]['lockstep_efficiency']:.2f}", flush=True)
+    out["matched"]["speedup_default_vs_rk4"] = out["matched"]["rk4"]["wall_s"] / out["matched"]["default"]["wall_s"]
+    tcases = _sharded(ej.tuning_cases(jax.random.key(11), n_tuning), n_tuning)
+    gains = ej.load_gains(Path(__file__).resolve().parents[1] / "results" / "tune" / "arc_gains.json")
+    out["tuning_step"] = {"cases": n_tuning, "t_final": t_final}
+    for mode in ("forward", "reverse"):
+        row = {}
+        for name, kw in (("rk4", dict(fixed, stages="scan")), ("default", {})):
+            program = ej.loss_program(tcases, "arc", mode, gains=gains, t_final=t_final, **kw)
+            t = timed(lambda: program(program.flat0, tcases), 1)
+            row[name] = {"median_s": t["median_s"], "compile_s": t["compile_s"]}
+        row["speedup_default_vs_rk4"] = row["rk4"]["median_s"] / row["default"]["median_s"]
+        out["tuning_step"][mode] = row
+        print(f"engine, tuning step {mode} ({n_tuning} cases): rk4 {row['rk4']['median_s']:.1f} s, default "
+              f"{row['default']['median_s']:.1f} s ({row['speedup_default_vs_rk4']:.2f}x)", flush=True)
+    return out
+
+
 def _finite(tree):
     """The report with NaN/inf as null (strict JSON), e.g. a cost XLA does not report."""
     if isinstance(tree, dict):
@@ -363,9 +412,21 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke test)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("results/benchmark"))
+    ap.add_argument("--engine-only", action="store_true",
+                    help="only the default engine against rk4 (written to OUT/engine.json)")
+    ap.add_argument("--engine-cases", type=int, default=None, help="matched cases of the engine comparison")
     args = ap.parse_args()
     q = int(args.quick)
     size = {k: v[q] for k, v in SIZES.items()}
+    if args.engine_cases is not None:
+        size["engine"] = (args.engine_cases,) + size["engine"][1:]
+    if args.engine_only:
+        report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                              "devices": N_DEVICES, "jax": jax.__version__}, "quick": args.quick,
+                  "engine": engine(*size["engine"])}
+        write_json_atomic(args.out / "engine.json", _finite(report))
+        print(f"wrote {args.out / 'engine.json'}")
+        return
     report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                           "devices": N_DEVICES, "jax": jax.__version__, "numpy": np.__version__},
               "quick": args.quick, "repeats": args.repeats, "dtype": "float64", "dt": 2e-5}
@@ -420,6 +481,7 @@ def main() -> None:
         for mode in ("forward", "reverse"):
             print(f"gradient memory {gm['cases']} x {gm['steps']} {mode}: "
                   f"temp {gm[mode].get('temp_size_in_bytes', 0) / 2**30:.2f} GiB")
+    report["engine"] = engine(*size["engine"])
     report["peers"] = {"diffrax": peer_diffrax(*size["diffrax"], args.repeats), "scipy": peer_scipy(*size["scipy"]),
                        "numpy_rk4": "left out: the law's partials come from JAX autodiff; a NumPy peer would need "
                                     "them derived by hand (a second implementation of the law)"}

@@ -8,10 +8,15 @@ Benchmarks (the same cases for every engine):
   tuning   ej.tuning_cases, the committed tuned ARC gains
            (results/tune/arc_gains.json), ej.TUNING: the tuning step's batch.
 
-The reference is Dopri8 at rtol = atol = --ref-rtol.  For every engine the
-script reports the wall time of one run_batch of all cases (median of
---repeats after a compiling call), steps per case, and the relative error of
-rms_e and max_u per case against the reference (median and max).  Writes
+The reference for rms_e is Dopri8 at rtol = atol = --ref-rtol.  max_u is a
+maximum of a spiky signal over time: Dopri8's long steps (0.4 ms on the
+tuning batch) sample it worse than a fine fixed step does, so its reference
+is the finest RK4 run, which evaluates u every 5 us (RK4 at 1e-5 and 5e-6 s
+agree to the figure in the JSON).  For every engine the script reports the
+wall time of one run_batch of all cases (median of --repeats after a
+compiling call), steps per case, the lockstep efficiency (mean / max steps:
+the cases run as one chunk) and the relative error of rms_e and max_u per case
+against the references (median and max), and the per-case values.  Writes
 OUT/convergence.json and OUT/convergence.png (error against wall time).
 """
 
@@ -65,12 +70,16 @@ def _run(cases, gains, scenario, t_final, numerics, repeats):
     return res.metrics, {"first_call_s": first, "median_s": float(np.median(times)), "times_s": times}
 
 
-def _errors(m, ref) -> dict:
-    ok = ~np.asarray(m.failed) & ~np.asarray(ref.failed)
-    out = {"n_failed": int(np.sum(m.failed)), "n_compared": int(ok.sum())}
+MAX_U_REFERENCE = "rk4 dt=5e-06"
+
+
+def _errors(m, refs: dict) -> dict:
+    out = {"n_failed": int(np.sum(m.failed))}
     for k in METRICS:
+        ref = refs[k]
+        ok = ~np.asarray(m.failed) & ~np.asarray(ref.failed)
         rel = np.abs(np.asarray(getattr(m, k))[ok] / np.asarray(getattr(ref, k))[ok] - 1)
-        out[k] = {"median": float(np.median(rel)), "max": float(np.max(rel))}
+        out[k] = {"median": float(np.median(rel)), "max": float(np.max(rel)), "n_compared": int(ok.sum())}
     return out
 
 
@@ -125,17 +134,25 @@ def main(argv=None) -> dict:
         cases, gains, scenario = _benchmark(bench, args.cases, args.gains)
         ref, ref_time = _run(cases, gains, scenario, args.t_final, reference, 0)
         data = {"n": cases.n, "reference": {"first_call_s": ref_time["first_call_s"], "steps": _steps(ref),
-                                            "n_failed": int(np.sum(ref.failed))}, "engines": {}}
+                                            "n_failed": int(np.sum(ref.failed)),
+                                            "max_u_reference": MAX_U_REFERENCE}, "engines": {}}
         print(f"{bench}: reference {ref_time['first_call_s']:.1f} s, steps {data['reference']['steps']}")
-        for name in args.engines:
+        runs = {}
+        # the max_u reference first, so that every engine compares against it
+        names = sorted(args.engines, key=lambda name: name != MAX_U_REFERENCE)
+        for name in names:
             m, t = _run(cases, gains, scenario, args.t_final, ENGINES[name], args.repeats)
+            runs[name] = m
+            refs = {"rms_e": ref, "max_u": runs.get(MAX_U_REFERENCE, ref)}
             steps = _steps(m)
-            data["engines"][name] = {**t, "numerics": ENGINES[name], "steps": steps, "errors": _errors(m, ref),
-                                     "lockstep_efficiency": steps["mean"] / steps["max"]}
+            data["engines"][name] = {**t, "numerics": ENGINES[name], "steps": steps, "errors": _errors(m, refs),
+                                     "lockstep_efficiency": steps["mean"] / steps["max"],
+                                     "per_case": {k: np.asarray(getattr(m, k)).tolist() for k in METRICS}}
             e = data["engines"][name]["errors"]
             print(f"  {name:<18} {t['median_s']:7.2f} s  steps mean {steps['mean']:8.0f} max {steps['max']:7d}  "
                   f"rms_e max {e['rms_e']['max']:.1e}  max_u max {e['max_u']['max']:.1e}  failed {e['n_failed']}",
                   flush=True)
+            data["reference"]["per_case"] = {k: np.asarray(getattr(ref, k)).tolist() for k in METRICS}
             report["benchmarks"][bench] = data
             write_json_atomic(args.out / "convergence.json", report)
     _figure(report, args.out / "convergence.png")

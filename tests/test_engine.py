@@ -38,7 +38,7 @@ def test_default_engine_matches_a_tight_reference(dense):
     for name in ("rms_e", "max_e", "rms_u", "max_u", "final_e"):
         assert abs(float(getattr(m, name)) / float(getattr(r, name)) - 1) < 1e-3, name
     # the state in units of its typical magnitudes (ej.STATE_SCALES): the global error is a few
-    # hundred times the local tolerance (measured: 1.6e-4 at rtol = atol = 1e-5)
+    # hundred times the local tolerance (measured: 1.6e-4 at rtol = atol = 1e-5, ten times the default)
     scale = np.array([1e-2, 1e-1, 1e6, 2e-5])
     np.testing.assert_allclose(np.asarray(sol.x) / scale, np.asarray(ref.x) / scale, rtol=0, atol=1e-3)
     # step statistics: far fewer steps than the fixed RK4's 1000 over 0.02 s
@@ -99,9 +99,11 @@ def test_a_step_budget_is_its_own_status_and_divergence_another():
     assert not int(tight.status) & int(ej.Status.MAX_STEPS)
 
 
-def test_vmap_simulate_equals_run_batch():
+def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
     cases = ej.sample_cases(jax.random.key(9), 3)
-    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, chunk_size=3)
+    # two chunks: the Pilot orders the cases by their step counts over its 5 % of the horizon first
+    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, chunk_size=2)
+    assert sorted(res.order.tolist()) == [0, 1, 2]
     b = BENCH
 
     def one(case):
@@ -115,6 +117,8 @@ def test_vmap_simulate_equals_run_batch():
         np.testing.assert_allclose(getattr(m, name), getattr(res.metrics, name), rtol=1e-4, err_msg=name)
     s = res.summary()
     assert s["n"] == 3 and s["max_steps"] == 0 and s["unstable"] == 0
+    with pytest.raises(ValueError, match="Pilot.fraction"):
+        ej.run_batch(cases, "arc", t_final=T, chunk_size=2, group=ej.Pilot(fraction=0.0))
 
 
 def test_sampled_data_control_integrates_the_plant_adaptively_between_instants():
@@ -125,8 +129,8 @@ def test_sampled_data_control_integrates_the_plant_adaptively_between_instants()
     np.testing.assert_allclose(adaptive.t, fixed.t)
     # the same law, xi, theta_hat and filter updates at the same instants: the engines differ by their
     # plant integration errors only.  Against Tsit5 at rtol 1e-11 (measured): e to 1.3e-10 m (RK4) and
-    # 1.2e-11 m (default); u, whose robust feedback magnifies state errors, to 1.2e-3 (RK4) and
-    # 1.1e-4 (default) of max |u|
+    # 1.2e-11 m (Tsit5 at rtol 1e-5); u, whose robust feedback magnifies state errors, to 1.2e-3 (RK4) and
+    # 1.1e-4 (Tsit5 at rtol 1e-5) of max |u|
     assert float(jnp.max(jnp.abs(adaptive.e - fixed.e))) < 1e-6 * float(jnp.max(jnp.abs(fixed.e)))
     np.testing.assert_allclose(adaptive.u, fixed.u, rtol=0, atol=2e-3 * float(jnp.max(jnp.abs(fixed.u))))
     # theta_hat integrates the same sensitive terms: RK4's error there is 2e-5 of theta_hat2 (measured)

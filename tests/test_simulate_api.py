@@ -73,10 +73,9 @@ def test_closed_loop_matches_scipy_dop853(model, gains, bounds):
     scale = np.array([1e-2, 1e-1, 1e6, 1e-4])
     fixed = ej.simulate(plant, model, gains, bounds, REF, t_final=T, solver="rk4", dt=1e-5, save_every=5000, **kw)
     np.testing.assert_allclose(np.asarray(fixed.x[-1]) / scale, x_ref / scale, rtol=0, atol=1e-7)
-    # the default engine at its tolerance, and tight
-    for tol, atol in ((ej.DEFAULT_RTOL, 1e-4), (1e-10, 1e-8)):
-        sol = ej.simulate(plant, model, gains, bounds, REF, t_final=T, ts=[T], rtol=tol, atol=tol, **kw)
-        np.testing.assert_allclose(np.asarray(sol.x[-1]) / scale, x_ref / scale, rtol=0, atol=atol)
+    # the adaptive engine, tight (its default tolerance is test_engine's)
+    sol = ej.simulate(plant, model, gains, bounds, REF, t_final=T, ts=[T], rtol=1e-10, atol=1e-10, **kw)
+    np.testing.assert_allclose(np.asarray(sol.x[-1]) / scale, x_ref / scale, rtol=0, atol=1e-8)
 
 
 def test_sampled_data_converges_to_continuous_and_noise_saturation(model, gains, bounds):
