@@ -45,13 +45,15 @@ def main(argv=None) -> dict:
     wall = time.perf_counter() - t0
     t_settle = min(bench.t_settle, args.t_final / 2)
     rows = {k: {m: float(v) for m, v in met.items()} for k, (_, met) in res.items()}
-    print(f"\nDefault benchmark ({args.t_final:g} s, dt = {bench.dt:g} s; rms_e and max_e for t >= {t_settle:g} s)")
+    engine = {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL}
+    print(f"\nDefault benchmark ({args.t_final:g} s, {engine['solver']} at rtol {engine['rtol']:g}; "
+          f"rms_e and max_e for t >= {t_settle:g} s)")
     print(f"{'controller':<10} {'rms_e [um]':>11} {'max_e [um]':>11} {'max|e1| [um]':>13} {'max|u| [mA]':>12} {'status':>7}")
     for k, r in rows.items():
         print(f"{LABELS[k]:<10} {1e6 * r['rms_e']:11.2f} {1e6 * r['max_e']:11.2f} {1e6 * r['max_e1']:13.2f} "
               f"{1e3 * r['max_u']:12.2f} {int(r['status']):7d}")
     write_json_atomic(args.out / "compare.json", {
-        "benchmark": "ehs_jax.default_benchmark()", "t_final": args.t_final, "dt": bench.dt, "t_settle": t_settle,
+        "benchmark": "ehs_jax.default_benchmark()", "t_final": args.t_final, "engine": engine, "t_settle": t_settle,
         "units": {"rms_e": "m", "max_e": "m", "max_e1": "m", "max_u": "A"}, "controllers": rows,
         "wall_s": wall,
     })
