@@ -208,8 +208,8 @@ def _norm(n: int):
     A non-finite error (a trial step that blew up) counts as infinite, which
     diffrax rejects with its smallest step factor; a NaN would poison the
     next step size instead.  The norm's derivative is finite everywhere
-    (zero and non-finite errors included): diffrax's initial-step estimate
-    differentiates it with a zero cotangent, and 0 * inf would be NaN.
+    (zero and non-finite errors included), so that a zero cotangent through
+    it stays zero rather than 0 * inf = NaN.
     """
     def norm(err):
         state = err[:n]
