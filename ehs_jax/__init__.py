@@ -9,7 +9,7 @@ from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, comp
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
 from .cases import DISTURBANCE_KINDS, Cases, Spreads, case_count, sample_cases
 from .grouping import Pilot
-from .devices import case_sharding, devices_dividing, use_compilation_cache, use_host_devices
+from .devices import case_sharding, devices_dividing, per_device, use_compilation_cache, use_host_devices
 from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
 from .integrators import STAGES, rk4_stability, rk4_step
 from .metrics import rms
@@ -34,7 +34,7 @@ __version__ = "0.1.0"
 __all__ = [
     "MATCHED", "REALISTIC", "UNROLL_CASE_STEPS", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
     "DISTURBANCE_KINDS", "Cases", "Spreads", "case_count", "sample_cases", "MultisineDisturbance", "Pilot",
-    "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
+    "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
     "CaseMetrics", "SearchBox", "WorstCase", "cases_from_unit", "worst_case_search",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",
     "AC", "ARC", "ARC_PRACTICAL", "DRC", "NOMINAL", "ARCConfig", "arc_control", "lyapunov_V4",

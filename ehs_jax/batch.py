@@ -3,8 +3,8 @@
 :func:`run_batch` runs the same closed loop as :func:`ehs_jax.simulate` for
 every case of a :class:`~ehs_jax.Cases` batch.  The cases are processed in
 chunks (bounded memory at any n); each chunk is one ``jit(vmap(...))`` call
-whose case axis is sharded over the local devices with ``jax.sharding``
-(several CPU devices through ``XLA_FLAGS=--xla_force_host_platform_device_count=N``,
+whose case axis is split over the local devices, one independent program per
+device (:func:`~ehs_jax.per_device`; several CPU devices through ``XLA_FLAGS=--xla_force_host_platform_device_count=N``,
 or every GPU).  By default only per-case :class:`~ehs_jax.CaseMetrics` come
 back; decimated trajectories are optional.
 
@@ -18,6 +18,7 @@ it on ``jax.local_devices()``; gather the per-case metrics (small) with
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any, NamedTuple
 
@@ -30,6 +31,7 @@ from . import _tree
 from ._progress import progress_bar
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
+from .devices import per_device
 from .grouping import Pilot
 from .loop import _Dyn, _Record, _Static
 from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
@@ -162,7 +164,12 @@ def _batch_impl(st: _Static, init: bool, dyn: _Dyn, cases: Cases):
     return jax.vmap(lambda c: _run_case(st, init, dyn, c))(cases)
 
 
-_batch_jit = jax.jit(_batch_impl, static_argnums=(0, 1))
+def _batch_on(st: _Static, init: bool, mesh: Mesh | None, dyn: _Dyn, cases: Cases):
+    """:func:`_batch_impl` with the cases split over mesh's devices, one program each (:func:`per_device`)."""
+    return per_device(functools.partial(_batch_impl, st, init), mesh, shared=1)(dyn, cases)
+
+
+_batch_jit = jax.jit(_batch_on, static_argnums=(0, 1, 2))
 
 
 def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
@@ -175,7 +182,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                   partials: str = "sparse", stages: str = "scan"):
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
-    The expensive part of :func:`run_batch` is ``_batch_jit(st, init, dyn, cases)``;
+    The expensive part of :func:`run_batch` is ``_batch_jit(st, init, mesh, dyn, cases)``;
     tuning and worst-case search call it (or its gradient) directly.  ``stages``
     as in :func:`run_batch` ("auto" decides on this batch's case-steps);
     ``adjoint`` as in :func:`~ehs_jax.simulate` (default "forward": plain
@@ -328,7 +335,7 @@ def _run_chunks(st, init, dyn, cases, index, shard, bar):
         # gather overlaps the devices' work
         launched = None
         if i < len(index):
-            launched = _batch_jit(st, init, dyn, jax.device_put(cases.take(index[i]), shard))
+            launched = _batch_jit(st, init, shard.mesh, dyn, jax.device_put(cases.take(index[i]), shard))
         if pending is not None:
             done.append(jax.device_get(pending))
             if bar is not None:

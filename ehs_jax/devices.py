@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import re
 
-__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding"]
+__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -64,12 +64,15 @@ def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
 
 
 def devices_dividing(n: int, devices=None) -> list:
-    """The longest prefix of ``devices`` (default ``jax.local_devices()``) whose length divides n.
+    """The longest prefix of ``devices`` (default ``jax.local_devices()``; or a Mesh's devices) whose length divides n.
 
     A case axis of length n shards evenly over these (one device at worst).
     """
     import jax
+    from jax.sharding import Mesh
 
+    if isinstance(devices, Mesh):
+        devices = devices.devices.ravel()
     devices = list(jax.local_devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices is empty")
@@ -85,3 +88,32 @@ def case_sharding(n: int, devices=None, axis: int = 0):
 
     return NamedSharding(Mesh(np.array(devices_dividing(n, devices)), ("cases",)),
                          PartitionSpec(*([None] * axis), "cases"))
+
+
+def per_device(fn, mesh, *, shared: int, axis: int = 0):
+    """fn(*shared_args, *case_args) -> per-case outputs, run as one independent program per device.
+
+    The first ``shared`` arguments are replicated; the others, and every
+    output, carry the case axis ``axis``, split over the "cases" axis of
+    ``mesh`` (a :func:`case_sharding` mesh).  Call it inside ``jit``.
+
+    Each device loops over its own share only, so an adaptive solve (a
+    while loop under vmap) on one device ends when that device's cases end.
+    Left to XLA's automatic partitioning, the vmapped loop instead runs in
+    lockstep on every device until the slowest case anywhere has ended, at
+    about the cost of one device doing all the work (docs/engine.md).  A mesh
+    of one device (or None) returns fn itself.
+    """
+    if mesh is None or mesh.size == 1:
+        return fn
+    import jax
+    from jax.sharding import PartitionSpec
+
+    cases = PartitionSpec(*([None] * axis), "cases")
+
+    def run(*args):
+        specs = (PartitionSpec(),) * shared + (cases,) * (len(args) - shared)
+        # check_vma off: diffrax's loops mix replicated and per-device values, which is exactly what is meant
+        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=cases, check_vma=False)(*args)
+
+    return run

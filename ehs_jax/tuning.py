@@ -35,10 +35,10 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from ._progress import progress_bar
-from .batch import Scenario, _batch_impl, _run_case, prepare_batch, summarize
+from .batch import Scenario, _batch_on, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
-from .cases import Cases, sample_cases
-from .devices import case_sharding
+from .cases import Cases, case_count, sample_cases
+from .devices import case_sharding, per_device
 from .io import atomic_path, write_json_atomic
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
@@ -499,11 +499,12 @@ def _decode(space: GainSpace, base, flat):
     return space.decode(unravel(flat), base)
 
 
-def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
+def _loss_fn(st, init, space: GainSpace, loss, mesh, dyn, base, flat, cases: Cases):
     """The loss at flat parameters over a batch, and (terms, number of DIVERGED cases).
 
     loss: a :class:`TuneLoss` or :class:`PeakScreen` (anything whose
     ``terms(metrics, gains, gains0, u_limit)`` gives a dict with "total").
+    The cases run on mesh's devices, one program each (:func:`~ehs_jax.per_device`).
     """
     gains = _decode(space, base, flat)
     # every case decodes its own copy of the parameters: in reverse mode the
@@ -511,17 +512,27 @@ def _loss_fn(st, init, space: GainSpace, loss, dyn, base, flat, cases: Cases):
     # across devices at every step (a collective per step: measured 12x
     # slower on 2 CPU devices); per-case copies sum once, after the loop
     copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
-    metrics = jax.vmap(lambda c, f: _run_case(st, init, dyn._replace(gains=_decode(space, base, f)), c)[0])(
-        cases, copies)
+
+    def run(d, b, c, f):
+        return jax.vmap(lambda cc, ff: _run_case(st, init, d._replace(gains=_decode(space, b, ff)), cc)[0])(c, f)
+
+    metrics = per_device(run, mesh, shared=2)(dyn, base, cases, copies)
     terms = loss.terms(metrics, gains, base, dyn.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(metrics.failed.astype(jnp.int32))
     return terms["total"], (terms, n_diverged)
 
 
-def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases):
-    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode; no gradient (None) for "primal"."""
-    fn = lambda f: _loss_fn(st, init, space, loss, dyn, base, f, cases)  # noqa: E731
+def _value_and_grad_impl(st, init, space, loss, gradient, mesh, dyn, base, flat, cases):
+    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode; no gradient (None) for "primal".
+
+    Reverse mode leaves the cases to XLA's automatic partitioning: diffrax's
+    checkpointed loop cannot be traced inside ``shard_map`` (equinox's
+    closure conversion rejects the per-device avals), so there the devices
+    step in lockstep.
+    """
+    split = None if gradient == "reverse" else mesh
+    fn = lambda f: _loss_fn(st, init, space, loss, split, dyn, base, f, cases)  # noqa: E731
     if gradient == "primal":
         value, aux = fn(flat)
         return value, None, aux
@@ -534,15 +545,15 @@ def _value_and_grad_impl(st, init, space, loss, gradient, dyn, base, flat, cases
 
 
 # static: the loop, the space, the loss and the mode; a second tune() with the same ones reuses the compilation
-_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4))
+_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4, 5))
 
 
-def _screen_impl(st, init, space: GainSpace, dyn, base, flat, cases: Cases) -> CaseMetrics:
+def _screen_impl(st, init, space: GainSpace, mesh, dyn, base, flat, cases: Cases) -> CaseMetrics:
     """Every case's metrics at flat parameters: :class:`PeakScreen`'s primal pass."""
-    return _batch_impl(st, init, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
+    return _batch_on(st, init, mesh, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
 
 
-_screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2))
+_screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2, 3))
 
 GRADIENT_MODES = ("primal", "forward", "reverse")
 
@@ -576,28 +587,34 @@ class LossProgram(NamedTuple):
     compilation per configuration (loop, space, loss, mode) and batch shape.
     """
 
-    args: tuple  # (static loop, init flag, space, loss, mode, traced loop inputs, base gains)
+    st: Any           # the loop's static configuration
+    init: bool        # trajectory initialization
+    space: GainSpace
+    loss: Any         # TuneLoss or PeakScreen
+    mode: str         # "primal", "forward" or "reverse"
+    mesh: Any         # the devices the cases are split over (a jax.sharding.Mesh)
+    dyn: Any          # the loop's traced inputs
+    base: Any         # the base gains (those at flat0; the fields outside the space stay these)
     flat0: Array
     unravel: Callable
 
     @property
-    def mode(self) -> str:
-        return self.args[4]
-
-    @property
-    def base(self):
-        """The base gains (those at ``flat0``; the fields outside the space stay these)."""
-        return self.args[6]
+    def args(self) -> tuple:
+        """The compiled program's leading arguments (static ones first), before (flat, cases)."""
+        return (self.st, self.init, self.space, self.loss, self.mode, self.mesh, self.dyn, self.base)
 
     def __call__(self, flat, cases):
-        return _value_and_grad(*self.args, flat, cases)
+        return _value_and_grad(*self.args, flat, jax.device_put(cases, case_sharding(case_count(cases), self.mesh)))
 
     def lower(self, flat, cases):
-        return _value_and_grad.lower(*self.args, flat, cases)
+        return _value_and_grad.lower(*self.args, flat,
+                                     jax.device_put(cases, case_sharding(case_count(cases), self.mesh)))
 
     def metrics(self, flat, cases) -> CaseMetrics:
-        st, init, space, _, _, dyn, base = self.args
-        return _screen(st, init, space, dyn, base, flat, cases)
+        """Every case's metrics at flat, for a batch of any size (split over the devices that divide it)."""
+        sharding = case_sharding(case_count(cases), self.mesh)
+        return _screen(self.st, self.init, self.space, sharding.mesh, self.dyn, self.base, flat,
+                       jax.device_put(cases, sharding))
 
 
 def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,
@@ -605,7 +622,7 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
                  loss: TuneLoss = TuneLoss(), t_final: float | None = None, solver=DEFAULT_SOLVER,
                  rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
                  max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float = 0.03,
-                 stages: str = "scan") -> LossProgram:
+                 stages: str = "scan", devices=None) -> LossProgram:
     """The tuning loss over batches shaped like ``cases``, or its gradient: what each :func:`tune` step runs.
 
     Args:
@@ -617,6 +634,8 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
       mode: "primal" (the loss only), "forward" (one jvp per parameter) or
         "reverse" (checkpointed reverse mode, memory bounded in the horizon).
       stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
+      devices: the cases are split over these, one program each (default
+        the local devices that divide the batch size, :func:`~ehs_jax.devices_dividing`).
     Raises:
       ValueError: for a bad mode, a space of the other controller kind or a bad loss.
     """
@@ -636,10 +655,11 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
                                   adjoint="reverse" if mode == "reverse" else "forward", t_settle=t_settle,
                                   u_limit=u_limit, checkpoint=mode == "reverse", check_dt=False, stages=stages)
     flat0, unravel = ravel_pytree(space.encode(base))
-    return LossProgram((st, init, space, loss, mode, dyn, base), flat0, unravel)
+    mesh = case_sharding(case_count(cases), devices).mesh
+    return LossProgram(st, init, space, loss, mode, mesh, dyn, base, flat0, unravel)
 
 
-def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devices, max_diverged: int, start,
+def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_diverged: int, start,
                u_limit: float):
     """evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence within tolerance?).
 
@@ -649,27 +669,24 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, devi
     and tolerates as many DIVERGED screened cases as ``start`` (the starting
     point) has on the same pool, or the batch's tolerated fraction if more.
     """
-    shard = case_sharding(batch_size, devices)
-    if screen_parts is not None:
+    if screen_parts is not None:  # every program places its cases on its devices
         screen, screen_run, screen_grad = screen_parts
-        shard_pool, shard_top = case_sharding(screen.cases, devices), case_sharding(screen.top_k, devices)
         allowed = (max_diverged * screen.cases) // batch_size  # the batch's tolerated fraction
 
     def evaluate(trial, step):
         k = jax.random.fold_in(key, step)
-        value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, jax.device_put(sampler(k, batch_size),
-                                                                                                 shard)))
+        value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, sampler(k, batch_size)))
         terms, ok = dict(terms), int(n_diverged) <= max_diverged
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
-        pool = jax.device_put(sampler(jax.random.fold_in(k, 1), screen.cases), shard_pool)
+        pool = sampler(jax.random.fold_in(k, 1), screen.cases)
         m = jax.device_get(screen_run(trial, pool))
         diverged = np.asarray(m.failed)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
         # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
         n_start = int(np.sum(jax.device_get(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
-        peak, peak_grad, _ = jax.device_get(screen_grad(trial, jax.device_put(pool.take(top), shard_top)))
+        peak, peak_grad, _ = jax.device_get(screen_grad(trial, pool.take(top)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
         return value + peak, grad + peak_grad, terms, ok and int(np.sum(diverged)) <= max(allowed, n_start)
 
@@ -790,7 +807,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         return loss_program(sampler(jax.random.fold_in(key, 0), n), controller, resolve_gradient(gradient, n),
                             gains=gains, setup=setup, scenario=scenario, space=space, loss=objective,
                             t_final=horizon, solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
-                            t_settle=settle, u_limit=u_limit)
+                            t_settle=settle, u_limit=u_limit, devices=devices)
 
     value_and_grad = prepare(batch_size, loss, t_final, t_settle)
     base, flat0, unravel = value_and_grad.base, value_and_grad.flat0, value_and_grad.unravel
@@ -803,7 +820,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
-    evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, devices, max_diverged, flat0,
+    evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, max_diverged, flat0,
                           u_limit)
 
     # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa

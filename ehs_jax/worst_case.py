@@ -27,7 +27,7 @@ from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases
-from .devices import case_sharding
+from .devices import case_sharding, per_device
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
@@ -134,36 +134,45 @@ def _with_config(dyn, config):
     return dyn if config is None else dyn._replace(config=config)  # None: PID, no config
 
 
-def _forward_impl(st, init, dyn, configs, box, setup, q):
-    """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c]."""
-    def family(config, q_c):
-        d = _with_config(dyn, config)
-        return jax.vmap(lambda x: _rms(st, init, d, box, setup, x))(q_c)
+def _forward_impl(st, init, mesh, dyn, configs, box, setup, q):
+    """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c].
 
-    return jax.vmap(family)(configs, q)
+    The starts (axis 1) are split over mesh's devices, one program each (:func:`~ehs_jax.per_device`).
+    """
+    def run(dyn, configs, box, setup, q):
+        def family(config, q_c):
+            d = _with_config(dyn, config)
+            return jax.vmap(lambda x: _rms(st, init, d, box, setup, x))(q_c)
+
+        return jax.vmap(family)(configs, q)
+
+    return per_device(run, mesh, shared=4, axis=1)(dyn, configs, box, setup, q)
 
 
-def _value_and_grad_impl(st, init, dyn, configs, box, setup, q):
+def _value_and_grad_impl(st, init, mesh, dyn, configs, box, setup, q):
     """(n_c, n, 6) points -> (rms_e (n_c, n), status (n_c, n), d rms_e / d q (n_c, n, 6)), forward mode."""
-    def one(d, q_one):
-        eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
-        value, tangent, status = jax.vmap(
-            lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
-            out_axes=(None, 0, None))(eye)
-        return value, status, tangent
+    def run(dyn, configs, box, setup, q):
+        def one(d, q_one):
+            eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
+            value, tangent, status = jax.vmap(
+                lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
+                out_axes=(None, 0, None))(eye)
+            return value, status, tangent
 
-    def family(config, q_c):
-        d = _with_config(dyn, config)
-        return jax.vmap(lambda x: one(d, x))(q_c)
+        def family(config, q_c):
+            d = _with_config(dyn, config)
+            return jax.vmap(lambda x: one(d, x))(q_c)
 
-    return jax.vmap(family)(configs, q)
+        return jax.vmap(family)(configs, q)
+
+    return per_device(run, mesh, shared=4, axis=1)(dyn, configs, box, setup, q)
 
 
-# Module-level, with only the loop's structure static: the ARC family (ARC, DRC,
-# AC, nominal differ in traced weights) shares one compilation per scenario, and
-# several of them are searched at once along a leading controller axis.
-_forward = jax.jit(_forward_impl, static_argnums=(0, 1))
-_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1))
+# Module-level, with only the loop's structure and the devices static: the ARC
+# family (ARC, DRC, AC, nominal differ in traced weights) shares one compilation
+# per scenario, and several of them are searched at once along a leading controller axis.
+_forward = jax.jit(_forward_impl, static_argnums=(0, 1, 2))
+_value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2))
 
 
 def _stable(status):
@@ -178,10 +187,10 @@ def _score(rms, status):
     return np.where(diverged(status), np.inf, np.where(_stable(status), rms, -np.inf))
 
 
-def _lanes(q: Array, devices) -> Array:
-    """q with its start axis (axis 1) sharded over the devices that divide it (one device: as is)."""
+def _lanes(q: Array, devices) -> tuple:
+    """(mesh, q with its start axis (axis 1) sharded over the devices of mesh: those that divide it)."""
     sharding = case_sharding(q.shape[1], devices, axis=1)
-    return q if sharding.mesh.size == 1 else jax.device_put(q, sharding)
+    return sharding.mesh, (q if sharding.mesh.size == 1 else jax.device_put(q, sharding))
 
 
 def _family(controllers) -> tuple[list, Any]:
@@ -246,8 +255,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), names[0] if configs is None else "arc",
                                   gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
-    args = (st, init, dyn, configs, box, setup)
-    q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
+    mesh, q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
+    args = (st, init, mesh, dyn, configs, box, setup)
 
     opt = optax.adam(learning_rate)
     opt_state = opt.init(q)
@@ -275,8 +284,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     n_random = n_starts * (n_iters + 1)
     start = time.perf_counter()
     q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
-    random_rms, random_status = (np.asarray(a) for a in
-                                 _forward(*args, _lanes(jnp.broadcast_to(q_random, (n_c,) + q_random.shape), devices)))
+    mesh_r, q_r = _lanes(jnp.broadcast_to(q_random, (n_c,) + q_random.shape), devices)
+    random_rms, random_status = (np.asarray(a) for a in _forward(*args[:2], mesh_r, *args[3:], q_r))
     random_s = time.perf_counter() - start
 
     hist, stat, pts = np.stack(history, axis=1), np.stack(statuses, axis=1), np.stack(points, axis=1)

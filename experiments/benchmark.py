@@ -183,7 +183,7 @@ def gradient_flop_count(n: int = 64) -> dict:
     """
     cases = ej.tuning_cases(jax.random.key(1), n)
     program = ej.loss_program(cases, "arc", "primal", solver="rk4", t_final=0.01, stages="unrolled")
-    st, init, space, _, _, dyn, base = program.args
+    st, init, space, dyn, base = program.st, program.init, program.space, program.dyn, program.base
     # the tuned gains per case, differentiated as such: the program decodes them once per run, not per step
     decoded = space.decode(program.unravel(program.flat0), base)
     flats = {name: jnp.broadcast_to(jnp.asarray(getattr(decoded, name)), (n,) + jnp.shape(getattr(decoded, name)))
@@ -264,7 +264,7 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     out = []
     for steps in step_counts:
         st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
-        compiled = batch._batch_jit.lower(st, init, dyn, cases).compile()
+        compiled = batch._batch_jit.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile()
         out.append({"cases": n_cases, "steps": steps, **_memory(compiled)})
     return out
 

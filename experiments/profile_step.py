@@ -129,11 +129,11 @@ def _program(name: str, n_cases: int, steps: int, stages: str):
     if name == "forward":
         cases = jax.device_put(ej.sample_cases(jax.random.key(0), n_cases), ej.case_sharding(n_cases))
         st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=t_final, stages=stages)
-        return batch._batch_jit.lower(st, init, dyn, cases).compile(), (dyn, cases)
+        return batch._batch_jit.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile(), (dyn, cases)
     cases = jax.device_put(ej.tuning_cases(jax.random.key(1), n_cases), ej.case_sharding(n_cases))
     program = ej.loss_program(cases, "arc", name.split("-")[1], solver="rk4", t_final=t_final, stages=stages)
     # the compiled program takes the traced arguments only: the loop inputs, the base gains, flat, cases
-    return program.lower(program.flat0, cases).compile(), program.args[5:] + (program.flat0, cases)
+    return program.lower(program.flat0, cases).compile(), (program.dyn, program.base, program.flat0, cases)
 
 
 def profile(n_cases: int, steps: int, stages: str | None = None, program: str = "forward") -> dict:

@@ -218,6 +218,20 @@ _SHARDED = textwrap.dedent("""
         diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)) / (np.abs(np.asarray(b)) + 1e-300)))
                    for a, b in pairs)
         out[solver] = {"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}
+    # the adaptive engine runs one program per device (ej.per_device): the same cases, in the same order,
+    # to the tolerance; and a forward-mode tuning gradient likewise
+    tight = dict(rtol=1e-10, atol=1e-10)
+    both = ej.run_batch(cases, "arc", t_final=0.01, chunk_size=4, **tight)
+    one = ej.run_batch(cases, "arc", t_final=0.01, chunk_size=4, devices=jax.local_devices()[:1], **tight)
+    diff = max(float(np.max(np.abs(np.asarray(getattr(both.metrics, f)) - np.asarray(getattr(one.metrics, f)))
+                            / np.abs(np.asarray(getattr(one.metrics, f))))) for f in ("rms_e", "max_u", "final_e"))
+    out["adaptive"] = {"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}
+    tc = ej.tuning_cases(jax.random.key(6), 4)
+    grads = [ej.loss_program(tc, "arc", "forward", t_final=0.01, devices=d, **tight)
+             for d in (jax.local_devices(), jax.local_devices()[:1])]
+    (v2, g2, _), (v1, g1, _) = (p(p.flat0, tc) for p in grads)
+    out["forward"] = {"mesh": int(grads[0].mesh.size), "value": abs(float(v2) - float(v1)) / abs(float(v1)),
+                      "grad": float(np.max(np.abs(np.asarray(g2) - np.asarray(g1))) / np.max(np.abs(np.asarray(g1))))}
     print(json.dumps(out))
 """)
 
@@ -228,6 +242,9 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["rk4"]["status_equal"] and result["rk4"]["diff"] <= 1e-13, result
+    # a case run on the wrong device's inputs, or results put back in another order, is off by O(1)
+    assert result["adaptive"]["status_equal"] and result["adaptive"]["diff"] <= 1e-7, result
+    assert result["forward"]["mesh"] == 2 and result["forward"]["value"] <= 1e-7 and result["forward"]["grad"] <= 1e-6, result
 
 
 def test_compilation_cache_stores_compiled_programs(tmp_path):
@@ -267,7 +284,7 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # reuses these two compilations
     configs = jax.tree_util.tree_map(lambda a, b: jnp.stack([jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)]),
                                      ej.ARC, ej.DRC)
-    args = (st, init, dyn, configs, box, SETUP)
+    args = (st, init, ej.case_sharding(2).mesh, dyn, configs, box, SETUP)  # the mesh the search picks for 2 or 8 starts
     value, _, grad = wc_mod._value_and_grad(*args, jnp.stack([q, q]))
 
     def forward(points):  # (n, 6) -> (2, n) rms_e, evaluated 8 points per call

@@ -189,7 +189,7 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
     state = tuning._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     strict, tolerant = (tuning._tune_step(state, tuning._evaluator(stub, None, lambda key, n: jnp.zeros(n),
-                                                                   jax.random.key(0), 2, None, m, flat, 0.03),
+                                                                   jax.random.key(0), 2, m, flat, 0.03),
                                           opt, space, unravel, 6) for m in (0, 1))
     assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
     assert tolerant.log["accepted"] == [True] and tolerant.log["loss"] == [pytest.approx(2.0)]
@@ -235,7 +235,7 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
         main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
         parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
         sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
-        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, None, 0, start, 0.03)(trial, 0)
+        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, 0, start, 0.03)(trial, 0)
 
     value, grad, terms, ok = evaluate([0])
     # the two largest peaks among the stable cases 1-3 are cases 1 and 3
