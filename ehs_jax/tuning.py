@@ -544,7 +544,7 @@ def _value_and_grad_impl(st, init, space, loss, gradient, mesh, dyn, base, flat,
     return jax.vmap(lambda t: jax.jvp(fn, (flat,), (t,), has_aux=True), out_axes=(None, 0, None))(eye)
 
 
-# static: the loop, the space, the loss and the mode; a second tune() with the same ones reuses the compilation
+# static: the loop, the space, the loss, the mode and the devices; a second tune() with the same ones reuses the compilation
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4, 5))
 
 
