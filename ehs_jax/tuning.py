@@ -598,23 +598,25 @@ class LossProgram(NamedTuple):
     flat0: Array
     unravel: Callable
 
-    @property
-    def args(self) -> tuple:
-        """The compiled program's leading arguments (static ones first), before (flat, cases)."""
-        return (self.st, self.init, self.space, self.loss, self.mode, self.mesh, self.dyn, self.base)
+    def _placed(self, cases) -> tuple:
+        """(the mesh of the devices that divide this batch, the cases placed over them)."""
+        sharding = case_sharding(case_count(cases), self.mesh)
+        return sharding.mesh, jax.device_put(cases, sharding)
+
+    def _call(self, program, flat, cases):
+        mesh, cases = self._placed(cases)
+        return program(self.st, self.init, self.space, self.loss, self.mode, mesh, self.dyn, self.base, flat, cases)
 
     def __call__(self, flat, cases):
-        return _value_and_grad(*self.args, flat, jax.device_put(cases, case_sharding(case_count(cases), self.mesh)))
+        return self._call(_value_and_grad, flat, cases)
 
     def lower(self, flat, cases):
-        return _value_and_grad.lower(*self.args, flat,
-                                     jax.device_put(cases, case_sharding(case_count(cases), self.mesh)))
+        return self._call(_value_and_grad.lower, flat, cases)
 
     def metrics(self, flat, cases) -> CaseMetrics:
         """Every case's metrics at flat, for a batch of any size (split over the devices that divide it)."""
-        sharding = case_sharding(case_count(cases), self.mesh)
-        return _screen(self.st, self.init, self.space, sharding.mesh, self.dyn, self.base, flat,
-                       jax.device_put(cases, sharding))
+        mesh, cases = self._placed(cases)
+        return _screen(self.st, self.init, self.space, mesh, self.dyn, self.base, flat, cases)
 
 
 def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,

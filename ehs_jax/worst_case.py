@@ -15,6 +15,7 @@ number of simulations.
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any, NamedTuple
 
@@ -134,38 +135,36 @@ def _with_config(dyn, config):
     return dyn if config is None else dyn._replace(config=config)  # None: PID, no config
 
 
-def _forward_impl(st, init, mesh, dyn, configs, box, setup, q):
-    """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c].
+def _over_starts(one, mesh, dyn, configs, box, setup, q):
+    """one(loop inputs, box, setup, point (6,)) over (n_c, n, 6) points, row c on controller configs[c].
 
     The starts (axis 1) are split over mesh's devices, one program each (:func:`~ehs_jax.per_device`).
     """
     def run(dyn, configs, box, setup, q):
         def family(config, q_c):
             d = _with_config(dyn, config)
-            return jax.vmap(lambda x: _rms(st, init, d, box, setup, x))(q_c)
+            return jax.vmap(lambda x: one(d, box, setup, x))(q_c)
 
         return jax.vmap(family)(configs, q)
 
     return per_device(run, mesh, shared=4, axis=1)(dyn, configs, box, setup, q)
+
+
+def _forward_impl(st, init, mesh, dyn, configs, box, setup, q):
+    """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c]."""
+    return _over_starts(functools.partial(_rms, st, init), mesh, dyn, configs, box, setup, q)
 
 
 def _value_and_grad_impl(st, init, mesh, dyn, configs, box, setup, q):
     """(n_c, n, 6) points -> (rms_e (n_c, n), status (n_c, n), d rms_e / d q (n_c, n, 6)), forward mode."""
-    def run(dyn, configs, box, setup, q):
-        def one(d, q_one):
-            eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
-            value, tangent, status = jax.vmap(
-                lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
-                out_axes=(None, 0, None))(eye)
-            return value, status, tangent
+    def one(d, box, setup, q_one):
+        eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
+        value, tangent, status = jax.vmap(
+            lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
+            out_axes=(None, 0, None))(eye)
+        return value, status, tangent
 
-        def family(config, q_c):
-            d = _with_config(dyn, config)
-            return jax.vmap(lambda x: one(d, x))(q_c)
-
-        return jax.vmap(family)(configs, q)
-
-    return per_device(run, mesh, shared=4, axis=1)(dyn, configs, box, setup, q)
+    return _over_starts(one, mesh, dyn, configs, box, setup, q)
 
 
 # Module-level, with only the loop's structure and the devices static: the ARC
@@ -256,7 +255,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
                                   gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
     mesh, q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
-    args = (st, init, mesh, dyn, configs, box, setup)
+    shared = (dyn, configs, box, setup)
 
     opt = optax.adam(learning_rate)
     opt_state = opt.init(q)
@@ -264,7 +263,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     start = time.perf_counter()
     bar = progress_bar(n_iters + 1, f"worst-case search {'+'.join(names)}", progress)
     for it in range(n_iters + 1):
-        value, status, grad = _value_and_grad(*args, q)
+        value, status, grad = _value_and_grad(st, init, mesh, *shared, q)
         value, status = np.asarray(value), np.asarray(status)
         history.append(value)
         statuses.append(status)
@@ -285,7 +284,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     start = time.perf_counter()
     q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
     mesh_r, q_r = _lanes(jnp.broadcast_to(q_random, (n_c,) + q_random.shape), devices)
-    random_rms, random_status = (np.asarray(a) for a in _forward(*args[:2], mesh_r, *args[3:], q_r))
+    random_rms, random_status = (np.asarray(a) for a in _forward(st, init, mesh_r, *shared, q_r))
     random_s = time.perf_counter() - start
 
     hist, stat, pts = np.stack(history, axis=1), np.stack(statuses, axis=1), np.stack(points, axis=1)
