@@ -1,5 +1,7 @@
 """Shared fixtures.  float64 and strict dtype promotion are set here, explicitly."""
 
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -28,3 +30,20 @@ def bounds():
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261212)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tuned_gains():
+    """The committed tuned ARC gains: kI = 96 > 0, so the integral-state terms of the law are live."""
+    g = ej.load_gains(ROOT / "results" / "tune" / "arc_gains.json")
+    assert float(g.kI) > 1.0
+    return g
+
+
+@pytest.fixture(scope="session", params=["default", "tuned"])
+def gain_set(request, gains, tuned_gains):
+    """Each law test twice: the default gains (kI = 0) and the committed tuned gains (kI = 96)."""
+    return gains if request.param == "default" else tuned_gains
