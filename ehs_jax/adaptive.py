@@ -226,14 +226,6 @@ def _controller(num, loop, atol: Array, n: int):
     return dfx.ClipStepSizeController(pid, jump_ts=jnp.reshape(loop.dyn.t_settle, (1,)))
 
 
-def _bound_ratio(loop, t, V4):
-    if loop.st.law == "pid":
-        return jnp.zeros_like(V4)
-    bound = loop.dyn.gains.theorem_bound(t)
-    positive = bound > 0
-    return jnp.where(positive, V4 / jnp.where(positive, bound, 1.0), 0.0)
-
-
 def _status(sol, maxima: _Maxima) -> Array:
     res = sol.result
     flags = jnp.where(res == dfx.RESULTS.event_occurred, int(Status.DIVERGED), 0)
@@ -253,7 +245,7 @@ def _metrics(loop, q, maxima: _Maxima, final_e, t_end, status, n_steps, n_reject
     return CaseMetrics(rms_e=_safe_sqrt(q[_E2] / late), max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u,
                        rms_u=_safe_sqrt(q[_U2] / span), sat_frac=q[_SAT] / span,
                        u_excess=_safe_sqrt(q[_EXCESS2] / span), max_V4_ratio=ratio,
-                       max_pressure=maxima.max_pressure, n_steps=jnp.asarray(n_steps, jnp.int32),
+                       max_pressure=maxima.max_pressure, V4_0=loop.V4_0, n_steps=jnp.asarray(n_steps, jnp.int32),
                        n_rejected=jnp.asarray(n_rejected, jnp.int32), t_end=t_end, status=status)
 
 
@@ -300,7 +292,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     def monitor(t, y, f):
         x = loop.to_physical(y[:nx])
         e = x[0] - loop.ref(t)[0]
-        values = _Maxima(jnp.abs(e), f[n + _ABS_U], _bound_ratio(loop, t, f[n + _V4]), jnp.abs(x[2]) / dyn.plant.Ps)
+        values = _Maxima(jnp.abs(e), f[n + _ABS_U], loop.bound_ratio(t, f[n + _V4]), jnp.abs(x[2]) / dyn.plant.Ps)
         on = jnp.asarray(True)
         return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
@@ -398,7 +390,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         V4 = jnp.zeros((), dtype) if st.law == "pid" else rec.V4
         u2, excess2, sat, abs_u = _u_channels(loop, u)
         interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts])
-        at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, _bound_ratio(loop, t, V4),
+        at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
                              jnp.abs(rec.x[2]) / dyn.plant.Ps)
         live = (k < n_control) & ((c.status & failed_bits) == 0)
         diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > dyn.e_max)

@@ -101,6 +101,7 @@ class _Loop(NamedTuple):
     ref: Callable
     dist: Callable | None
     transition: Array  # (4, 4) exact ZOH transition of the trajectory filter over control_dt
+    V4_0: Array        # V4 of the initial state (0 with trajectory initialization): where (48) starts
 
     @property
     def sampled(self) -> bool:
@@ -120,6 +121,20 @@ class _Loop(NamedTuple):
         if self.st.law == "pid":
             return jnp.zeros_like(ed)
         return filter_derivative(ed, self.dyn.gains.filter_pole)
+
+    def theorem_bound(self, t):
+        """Theorem 1 A's bound (48) on V4(t) for this run (NaN for PID)."""
+        if self.st.law == "pid":
+            return jnp.full_like(t, jnp.nan)
+        return self.dyn.gains.theorem_bound(t, self.V4_0)
+
+    def bound_ratio(self, t, V4):
+        """V4 / bound (48); 0 where the bound is 0 (t = 0 with V4(0) = 0) and for PID."""
+        if self.st.law == "pid":
+            return jnp.zeros_like(V4)
+        bound = self.theorem_bound(t)
+        positive = bound > 0
+        return jnp.where(positive, V4 / jnp.where(positive, bound, 1.0), 0.0)
 
     def noise(self, k):
         if not self.st.noisy:
@@ -216,7 +231,7 @@ def _make_loop(st: _Static, dyn: _Dyn) -> _Loop:
     """The closed loop for one configuration."""
     ref = _tree.combine(dyn.ref, st.ref)
     dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
-    loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=dyn.x0.dtype))
+    loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=dyn.x0.dtype), jnp.zeros((), dyn.x0.dtype))
     if st.law != "pid" and loop.sampled:  # loop-invariant: computed once here, not per control update
         loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(dyn.gains.filter_pole) * loop.control_dt))
     return loop
@@ -231,7 +246,16 @@ def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopSta
                                      dyn.bounds)
     else:
         ed0 = jnp.zeros(4, x0.dtype)
-    return loop, LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
+    s0 = LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
+    if st.law == "pid":
+        loop = loop._replace(V4_0=jnp.full((), jnp.nan, x0.dtype))
+    elif not init_trajectory:
+        # (48) starts from V4(0) of the true (noise-free) initial state.  With trajectory
+        # initialization V4(0) = 0 by construction (Lemma 4) and stays exactly 0: the
+        # round-off of a computed V4(0) would make V4/bound at t = 0 a ratio of round-offs.
+        V4_0 = loop.control(x0[:4], s0.xi, s0.theta_hat, loop.r(jnp.zeros((), x0.dtype), ed0))[2][0]
+        loop = loop._replace(V4_0=V4_0)
+    return loop, s0
 
 
 def flatten_state(s: LoopState) -> Array:

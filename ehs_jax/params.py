@@ -172,10 +172,13 @@ class ARCGains:
         """Ultimate level of Theorem 1: w2 eps2 + w3 eps3 + w4 eps4."""
         return self.w2 * self.eps2 + self.w3 * self.eps3 + self.w4 * self.eps4
 
-    def theorem_bound(self, t: Array) -> Array:
-        """Theorem 1 A: V4(t) <= eps_V/lambda_V (1 - exp(-lambda_V t)) when V4(0) = 0."""
+    def theorem_bound(self, t: Array, V4_0: Array = 0.0) -> Array:
+        """Theorem 1 A, eq. (48): V4(t) <= exp(-lambda_V t) V4(0) + eps_V/lambda_V (1 - exp(-lambda_V t)).
+
+        V4_0 = V4(0); trajectory initialization makes it 0, which gives (54).
+        """
         lam = self.lambda_V
-        return self.eps_V / lam * -jnp.expm1(-lam * t)
+        return jnp.exp(-lam * t) * V4_0 + self.eps_V / lam * -jnp.expm1(-lam * t)
 
 
 @_pytree

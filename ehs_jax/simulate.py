@@ -67,12 +67,7 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
     dyn = loop.dyn
     late = t >= dyn.t_settle
     abs_e, abs_u = jnp.abs(rec.e), jnp.abs(rec.u)
-    if loop.st.law == "pid":
-        ratio = jnp.zeros_like(abs_e)
-    else:
-        bound = dyn.gains.theorem_bound(t)
-        positive = bound > 0
-        ratio = jnp.where(positive, rec.V4 / jnp.where(positive, bound, 1.0), 0.0)
+    ratio = loop.bound_ratio(t, rec.V4)
     return _Acc(acc.sum_e2 + jnp.where(late, rec.e ** 2, 0.0), acc.n_late + late.astype(abs_e.dtype),
                 jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
                 acc.sum_u2 + rec.u ** 2, acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype),
@@ -81,12 +76,12 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
                 abs_e)
 
 
-def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array) -> CaseMetrics:
+def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array, V4_0: Array) -> CaseMetrics:
     ratio = jnp.full_like(acc.max_ratio, jnp.nan) if law == "pid" else acc.max_ratio
     return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
                        final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
                        sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
-                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, n_steps=n_steps,
+                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, V4_0=V4_0, n_steps=n_steps,
                        n_rejected=jnp.zeros_like(n_steps), t_end=t_end, status=status)
 
 
@@ -167,7 +162,7 @@ def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
     status0, t0, acc0 = _tree.anchored_zeros((jnp.zeros((), jnp.int32), zero, _Acc(*(zero for _ in _Acc._fields))),
                                              dyn)
     (_, status, t_end, acc), kept = jax.lax.scan(segment, (s0, status0, t0, acc0), jnp.arange(n_steps // S + 1))
-    metrics = _metrics(acc, status, st.law, t_end, jnp.round(t_end / st.dt).astype(jnp.int32))
+    metrics = _metrics(acc, status, st.law, t_end, jnp.round(t_end / st.dt).astype(jnp.int32), loop.V4_0)
     return metrics, (kept if st.keep else None)
 
 
@@ -178,7 +173,7 @@ def _solution(st: _Static, dyn: _Dyn, metrics: CaseMetrics, kept: dict) -> Solut
     else:
         n_save = st.n_control // st.save_every
         t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
-    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t)
+    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t, metrics.V4_0)
     fields = {f: kept.get(f) for f in _Record._fields}
     return Solution(t=t, V4_bound=bound, status=metrics.status, metrics=metrics, **fields)
 

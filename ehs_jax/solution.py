@@ -65,12 +65,16 @@ class CaseMetrics(NamedTuple):
       updates) with |u| >= u_limit.
     u_excess: RMS over the run of max(|u| - u_limit, 0) [A]: a differentiable
       measure of how far u leaves the valve's range (tuning penalizes it).
-    max_V4_ratio: max over the run of V4 / (Theorem 1 A bound); <= 1 when the
-      theorem's bound holds (0 where the bound is 0, i.e. at t = 0; NaN for PID).
+    max_V4_ratio: max over the run of V4 / (Theorem 1 A bound (48), from V4_0);
+      <= 1 when the theorem's bound holds (0 where the bound is 0, i.e. at
+      t = 0 with V4(0) = 0; NaN for PID).
     max_pressure: max over the run of |P_L| / P_s of the true plant: the
       actuator's force headroom.  Near 1 the valve's flow gain sqrt(P_s - |P_L|)
       vanishes, the law's inversion of it asks for ever more current and the
       loop stiffens.
+    V4_0: V4 at t = 0 of the true initial state, where the bound (48) starts:
+      exactly 0 with trajectory initialization (53) (Lemma 4; (48) is then
+      (54)); NaN for PID.
     n_steps, n_rejected: accepted and rejected integrator steps (int32; RK4:
       its fixed steps and 0).
     t_end: the time the run reached [s] (t_final unless it failed).
@@ -87,6 +91,7 @@ class CaseMetrics(NamedTuple):
     u_excess: Array
     max_V4_ratio: Array
     max_pressure: Array
+    V4_0: Array
     n_steps: Array
     n_rejected: Array
     t_end: Array

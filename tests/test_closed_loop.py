@@ -77,6 +77,26 @@ def test_theorem1a_bound_holds_at_every_step(batch_sim, model, gains, bounds):
     assert float(np.max(ratio)) > 1e-4
 
 
+def test_theorem1a_without_trajectory_initialization_uses_48(model, bounds, tuned_gains):
+    # x0 off the reference and no trajectory initialization: V4(0) > 0, so the bound is (48), not (54)
+    theta, theta_hat0, dist, _ = _admissible_cases(jax.random.key(3), 8, bounds, model)
+    x0 = jnp.tile(jnp.array([0.002, 0.25, 1e5, 2e-5]), (8, 1))
+
+    def one(theta, theta_hat0, dist, x0):
+        return ej.simulate(_plant_from_theta(model, theta), model, tuned_gains, bounds, REF, t_final=0.3,
+                           theta_hat0=theta_hat0, disturbance=dist, x0=x0, init_trajectory=False,
+                           ts=np.concatenate([[0.0, 1e-5], np.linspace(1e-3, 0.3, 300)]))
+
+    sol = jax.jit(jax.vmap(one))(theta, theta_hat0, dist, x0)
+    assert np.all(np.asarray(sol.status) == 0)
+    V4, bound, V4_0 = np.asarray(sol.V4), np.asarray(sol.V4_bound), np.asarray(sol.metrics.V4_0)
+    np.testing.assert_allclose(V4_0, V4[:, 0], rtol=1e-12)         # the metric is V4 at t = 0
+    np.testing.assert_allclose(bound, tuned_gains.theorem_bound(np.asarray(sol.t), V4_0[:, None]), rtol=1e-14)
+    assert np.all(V4 <= bound * (1 + 1e-9)) and np.all(np.asarray(sol.metrics.max_V4_ratio) <= 1.0)
+    # (54) alone would be broken at once: at t = 1e-5 s it is eps_V t ~ 1.6e-3, V4 still ~V4(0) ~ 1
+    assert np.all(V4[:, 1] > 10 * np.asarray(tuned_gains.theorem_bound(np.asarray(sol.t)[:, 1])))
+
+
 def test_theorem1b_adaptation_beats_drc_tenfold_without_uncertain_nonlinearity(batch_sim, model, gains, bounds):
     theta, theta_hat0, _, x0 = _admissible_cases(jax.random.key(2), 4, bounds, model)
     constant = ej.SinusoidalDisturbance(theta[:, 1], jnp.zeros(4), jnp.ones(4), jnp.zeros(4))  # d~ = 0

@@ -85,6 +85,11 @@ def test_theorem_bound_closed_form():
     g = ej.ARCGains(k2=10.0, k3=20.0, k4=30.0, w2=1.0, w3=2.0, w4=3.0, eps2=1.0, eps3=1.0, eps4=1.0)
     assert float(g.lambda_V) == 20.0 and float(g.eps_V) == 6.0
     np.testing.assert_allclose(g.theorem_bound(np.array([0.0, 0.1])), [0.0, 6 / 20 * (1 - np.exp(-2.0))])
+    # (48) from V4(0) = 5: the solution of the comparison equation V' = -lambda_V V + eps_V (SciPy)
+    from scipy.integrate import solve_ivp
+    ts = np.array([0.0, 0.01, 0.1, 0.5])
+    ode = solve_ivp(lambda t, V: -20.0 * V + 6.0, (0.0, 0.5), [5.0], t_eval=ts, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(g.theorem_bound(ts, 5.0), ode.y[0], rtol=1e-10)
 
 
 def test_gradients_and_updates_are_not_validated_as_parameters():
