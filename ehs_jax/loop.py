@@ -157,22 +157,29 @@ class _Loop(NamedTuple):
             u = jnp.clip(u, -d.u_max, d.u_max)
         return (u,) + out
 
-    # With the reduced valve the loop integrates Q_L in place of x_v.  The ARC
+    # With the reduced valve the loop integrates q = Q_L in place of x_v.  The ARC
     # law's u jumps where x_v changes sign (g3 does), so x_v' is discontinuous
     # there, but Q_L' = dQ_L/dx3 x3' + g3 x_v' is continuous: in these
-    # coordinates RK4 keeps its order across valve reversals.
+    # coordinates RK4 keeps its order across valve reversals.  q takes the
+    # pressure drop floored as the law's g3 does (a millionth of Ps), so it
+    # stays invertible past the pressure limit, where the plant's flow is 0
+    # but the spool still moves: there q = kq sqrt(floor) x_v.
+    def _coordinate(self, P_L, x_v):
+        p = self.dyn.plant
+        return load_flow(P_L, x_v, p, _MIN_DROP_FRACTION * p.Ps)
+
     def to_physical(self, xs):
         """Integrated plant coordinates -> (x_L, v, P_L, x_v[, x_v', x_v''])."""
         if self.st.valve == "full":
             return xs
         p = self.dyn.plant
-        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(Q_L) = sgn(x_v)
+        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(q) = sgn(x_v)
         return xs.at[3].set(xs[3] / g3)
 
     def from_physical(self, x):
         if self.st.valve == "full":
             return x
-        return x.at[3].set(load_flow(x[2], x[3], self.dyn.plant))
+        return x.at[3].set(self._coordinate(x[2], x[3]))
 
     def plant_at(self, t) -> PlantParams:
         """The true plant at time t: beta_e(t) = beta_e (1 + beta_drift t) when drifting."""
@@ -189,8 +196,8 @@ class _Loop(NamedTuple):
         if self.st.valve == "full":
             return plant_rhs_full(x, u, p, d, self.st.plant_friction)
         dx = plant_rhs(x, u, p, d, self.st.plant_friction)
-        _, dQ = jax.jvp(lambda P, xv: load_flow(P, xv, p), (x[2], x[3]), (dx[2], dx[3]))
-        return dx.at[3].set(dQ)
+        _, dq = jax.jvp(self._coordinate, (x[2], x[3]), (dx[2], dx[3]))
+        return dx.at[3].set(dq)
 
     def rhs(self, t, s: LoopState, noise=0.0):
         """Continuous-time closed loop: (dS/dt, record at (t, s))."""

@@ -106,3 +106,50 @@ def test_theorem1b_adaptation_beats_drc_tenfold_without_uncertain_nonlinearity(b
     final = lambda s: np.asarray(ej.rms(s.e, s.t, 1.75))
     assert np.all(np.asarray(arc.status) == 0) and np.all(np.asarray(drc.status) == 0)
     assert np.all(final(arc) * 10.0 <= final(drc)), (final(arc), final(drc))
+
+
+def test_reduced_valve_coordinates_keep_x_v_past_the_pressure_limit(model, gains, bounds):
+    # the loop integrates q = Q_L (drop floored) in place of x_v: invertible on both sides of |P_L| = Ps
+    from ehs_jax.loop import _bind
+    from ehs_jax.simulate import _prepare
+
+    st, init, dyn = _prepare(model, model, gains, bounds, REF, t_final=0.1, theta_hat0=ej.theta_from_plant(model))
+    loop, _ = _bind(st, dyn, init)
+    Ps = float(model.Ps)
+    for x in ([0.01, 0.2, 0.3 * Ps, 4e-5], [0.0, -0.1, 1.2 * Ps, 3e-5], [0.0, 0.1, -1.5 * Ps, -2e-5],
+              [0.0, 0.0, 2.0 * Ps, -1e-5]):
+        x = jnp.asarray(x)
+        np.testing.assert_allclose(loop.to_physical(loop.from_physical(x)), x, rtol=1e-14)
+        # the coordinates' rhs is the physical rhs seen through them; past the limit x_v' = (K u - x_v)/tau
+        u = jnp.asarray(0.004)
+        xs = loop.from_physical(x)
+        _, dx = jax.jvp(loop.to_physical, (xs,), (loop.plant_rhs(0.0, xs, u),))
+        np.testing.assert_allclose(dx, ej.plant_rhs(x, u, model, 0.0, "stribeck"), rtol=1e-12, atol=1e-20)
+
+
+def test_pid_run_through_the_pressure_limit_matches_scipy_in_physical_coordinates(model):
+    # PID (u continuous, so x_v' is too) with kp x 10 drives |P_L| to ~2 Ps: the plant's flow is 0
+    # past the limit while the spool keeps moving.  SciPy integrates (x_L, v, P_L, x_v, xi) directly.
+    from scipy.integrate import solve_ivp
+
+    g = ej.PIDGains(kp=1.0, ki=3.7, kd=0.002, kff=0.006)
+    ts = np.linspace(0.0, 0.5, 51)
+    # the orifice's sqrt(drop) is not Lipschitz where the drop reaches 0: both integrators need
+    # 1e-12 to agree to ~1e-7 of the state scales (at 1e-10 they differ by 2e-5 on x_v, converging)
+    sol = ej.simulate(model, model, g, None, REF, t_final=0.5, theta_hat0=ej.theta_from_plant(model),
+                      controller="pid", plant_friction="tanh", rtol=1e-12, atol=1e-12, ts=ts, max_steps=100_000)
+    assert int(sol.status) == int(ej.Status.PRESSURE_LIMIT) and float(sol.metrics.max_pressure) > 1.5
+
+    @jax.jit
+    def rhs(t, y):
+        r = REF(t)
+        u = ej.pid_control(y[:4], y[4], r, g)
+        return jnp.append(ej.plant_rhs(y[:4], u, model, 0.0, "tanh"), y[0] - r[0])
+
+    ref = solve_ivp(lambda t, y: np.asarray(rhs(t, y)), (0.0, 0.5), np.zeros(5), method="DOP853", rtol=1e-12,
+                    atol=1e-12 * np.array([1e-2, 1e-1, 1e6, 1e-5, 1e-3]), t_eval=ts)
+    assert ref.status == 0
+    scale = np.array([1e-2, 1e-1, 1e6, 1e-5])  # x_L 1 cm, v 0.1 m/s, P_L 1 MPa, x_v 10 um
+    err = np.max(np.abs(np.asarray(sol.x) - ref.y[:4].T) / scale, axis=0)
+    # observed <= 3.3e-7 (x_v); a loop that loses x_v past the limit is off by O(1) here
+    assert np.all(err < 3e-6), err
