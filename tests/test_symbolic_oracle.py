@@ -9,21 +9,13 @@
   reproduces ``ej.simulate(..., solver="dopri8")`` in the matched setting.
 * The symbolic law's operation count (sympy.count_ops after cse) is reported.
 
-Tolerances.  Each quantity q must satisfy
-    |q_autodiff - q_symbolic| <= 1e-10 |q_symbolic| + allowance(q),
-where the allowance is the first-order effect on q of the round-off in
-arc.py's evaluation of the projection's derivatives (see
-:func:`_projection_roundoff`).  Why it is needed: near the outer end of the
-projection band (y -> 1) pi' = 1 - s(y) ~ 35 (1 - y)^4 and pi'' ~ (1 - y)^3,
-and ehs_jax.projection evaluates them in the power basis (Horner), which
-carries an absolute error ~1e-14 -- up to ~1e-7 relative where pi' ~ 1e-7.
-With 60-digit mpmath evaluation of the symbolic expressions (during
-development) the oracle, which evaluates the factored forms (1 - y)^4 q(y),
-was within 4e-12 of the exact law at every such state, while arc.py was up
-to 1.2e-10 off: the gap is arc.py's projection round-off, not a discrepancy
-in the law.  Outside the band (identity or clamped: pi', pi'' exact in both)
-the allowance is exactly zero and the raw 1e-10 relative bound applies; it
-is also checked on its own below.
+Tolerance.  Each quantity q must satisfy
+    |q_autodiff - q_symbolic| <= 1e-10 |q_symbolic|
+at every state, inside the projection's bands included: near a band's
+outer end (y -> 1) pi' ~ 35 (1 - y)^4 and pi'' ~ (1 - y)^3 are tiny, and
+both sides evaluate them to a few ulps relative (ehs_jax.projection in its
+factored forms, the oracle in SymPy's factored ones), which
+test_projection_matches_oracle checks directly.
 """
 
 from __future__ import annotations
@@ -113,38 +105,10 @@ def batched(law):
     return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, 0, None, None, None)))
 
 
-# ---------------------------------------------------------------- the tolerance
-
-_E = np.polynomial.Polynomial([0.0, 1.0, 0.0, 0.0, 0.0, -7.0, 14.0, -10.0, 2.5])  # ehs_jax.projection's profile
-
-
-def _projection_roundoff(theta_hat, bounds) -> np.ndarray:
-    """(n, 3, PI_ORDER + 1) bound on the absolute error of arc.py's pi^(k) values.
-
-    ehs_jax.projection evaluates pi = edge +- 2 eps E(y), pi' = E'(y) and
-    pi'' = +-E''(y)/(2 eps) by Horner's rule in the power basis.  Horner's
-    error is at most gamma_{2 deg} S(y) ~ 16 u S(y), S(y) = sum_j |c_j| y^j
-    (Higham, Accuracy and Stability, eq. (5.3)); the rounding of y (2 u
-    relative) moves E^(k)(y) by at most 2 u y |E^(k+1)(y)| <= 5 u S(y), and
-    the final products and sums add a few u more: 32 u S(y) covers all
-    (test_projection_matches_and_roundoff_bound_holds checks it against
-    arc.py's actual errors).  Zero outside the band, where both
-    implementations are exact (pi' = 1, pi'' = 0 inside Omega_theta; 0 and 0
-    when clamped).
-    """
+def _in_band(theta_hat, bounds) -> np.ndarray:
+    """Where an estimate lies strictly inside a projection band (pi' and pi'' not exact there)."""
     lo, hi, eps = (np.asarray(a, float) for a in (bounds.theta_min, bounds.theta_max, bounds.eps_theta))
-    width = 2 * eps
-    below = (theta_hat > lo - width) & (theta_hat < lo)
-    above = (theta_hat < hi + width) & (theta_hat > hi)
-    y = np.where(below, (lo - theta_hat) / width, np.where(above, (theta_hat - hi) / width, 0.0))
-    u = 32 * np.finfo(float).eps / 2  # 32 unit roundoffs
-    out = np.zeros(theta_hat.shape + (sl.PI_ORDER + 1,))
-    for k in range(sl.PI_ORDER + 1):
-        bound = np.polynomial.Polynomial(np.abs(_E.deriv(k).coef))(y) * width ** (1 - k)
-        if k == 0:
-            bound = bound + np.abs(np.where(below, lo, hi))
-        out[..., k] = np.where(below | above, u * bound, 0.0)
-    return out
+    return ((theta_hat > lo - 2 * eps) & (theta_hat < lo)) | ((theta_hat > hi) & (theta_hat < hi + 2 * eps))
 
 
 def _oracle_outputs(o: dict) -> dict:
@@ -154,11 +118,10 @@ def _oracle_outputs(o: dict) -> dict:
 def compare_with_oracle(law, config, model, bounds, seed: int, n: int = N_STATES) -> dict:
     """Max discrepancies of ``law`` (as :func:`_production_law`) against the oracle at n random states.
 
-    Returns {quantity: {"rel": max raw relative error, "rel_outside_band": the
-    same over states with no estimate in a projection band, "ratio": max of
-    error / tolerance, "outside_count": how many such states, "allowance_q90",
-    "allowance_max": quantiles of allowance / |q|}} for u, theta_hat_dot (per
-    component, maximum taken) and V4.
+    Returns {quantity: {"rel": max relative error, "rel_in_band": the same
+    over states with an estimate in a projection band, "in_band_count": how
+    many such states}} for u, theta_hat_dot (per component, maximum taken)
+    and V4.
     """
     rng = np.random.default_rng(seed)
     x, xi, th, r = _random_states(rng, n, model, bounds)
@@ -169,51 +132,36 @@ def compare_with_oracle(law, config, model, bounds, seed: int, n: int = N_STATES
     params = sl.params_from(model, ej.ARCGains(), bounds, config)
     params.update({k: v for k, v in g.items() if k not in ("gamma", "filter_pole")})
     params.update({f"gamma{i + 1}": g["gamma"][:, i] for i in range(3)})
-    pi = sl.projection_values(th, params)
-    want = _oracle_outputs(sl.law_at_projection(x, xi, r, pi, params))
+    want = _oracle_outputs(sl.law_at_projection(x, xi, r, sl.projection_values(th, params), params))
 
-    # first-order effect of each pi_i^(k) round-off (central difference at the bound itself)
-    delta = _projection_roundoff(th, bounds)
-    allowance = {k: np.zeros_like(v) for k, v in want.items()}
-    for i in range(3):
-        for k in range(sl.PI_ORDER + 1):
-            if not np.any(delta[:, i, k]):
-                continue
-            step = np.zeros_like(pi)
-            step[:, i, k] = delta[:, i, k]
-            plus = _oracle_outputs(sl.law_at_projection(x, xi, r, pi + step, params))
-            minus = _oracle_outputs(sl.law_at_projection(x, xi, r, pi - step, params))
-            for q in allowance:
-                allowance[q] += 0.5 * np.abs(plus[q] - minus[q])
-    outside = ~np.any(delta > 0, axis=(1, 2))
+    in_band = np.any(_in_band(th, bounds), axis=1)
     stats = {}
     for q in want:
         assert np.all(np.isfinite(want[q])) and np.all(np.isfinite(got[q])), q
         err, scale = np.abs(got[q] - want[q]), np.abs(want[q])
-        rel = np.where(err > 0, err / np.where(scale > 0, scale, 1.0), 0.0)
-        tol = RTOL * scale + allowance[q]
-        ratio = np.where(err > 0, err / np.where(tol > 0, tol, 1e-300), 0.0)
-        pick = (lambda a: a) if rel.ndim == 1 else (lambda a: a.max(axis=-1))
-        loose = allowance[q] / np.where(scale > 0, scale, np.inf)
-        stats[q] = {"rel": float(rel.max()), "rel_outside_band": float(pick(rel)[outside].max()),
-                    "ratio": float(ratio.max()), "outside_count": int(outside.sum()),
-                    "allowance_q90": float(np.quantile(pick(loose), 0.9)), "allowance_max": float(loose.max())}
+        rel = np.where(err > 0, err / np.where(scale > 0, scale, np.finfo(float).tiny), 0.0)
+        rel = rel if rel.ndim == 1 else rel.max(axis=-1)
+        stats[q] = {"rel": float(rel.max()), "rel_in_band": float(rel[in_band].max()),
+                    "in_band_count": int(in_band.sum())}
     return stats
 
 
 # ---------------------------------------------------------------- tests
 
-def test_projection_matches_and_roundoff_bound_holds(oracle, bounds, rng):
+def test_projection_matches_oracle(oracle, bounds, rng):
     """The oracle's Piecewise pi, pi', pi'' against ehs_jax.smooth_projection and its jax derivatives.
 
-    Also checks the round-off model of the law comparison: |arc.py - oracle| <= that bound.
+    Both evaluate pi' and pi'' in factored forms, so they agree to a few ulps
+    relative everywhere, the bands' outer ends (pi' ~ 35 (1 - y)^4) included.
     """
     th = _random_theta_hat(rng, 4096, bounds)
-    lo, hi, eps = (jnp.asarray(a) for a in (bounds.theta_min, bounds.theta_max, bounds.eps_theta))
 
+    # the bounds are arguments, as in the law: as compile-time constants XLA
+    # would turn / (2 eps) into * (1 / (2 eps)), an ulp off in y, and near
+    # y = 1 an ulp in y is 4 / (1 - y) ulps in pi' (the oracle divides)
     @jax.jit
-    @jax.vmap
-    def jax_projection(t):  # (3,) -> (3, 3): component, derivative order
+    @functools.partial(jax.vmap, in_axes=(0, None, None, None))
+    def jax_projection(t, lo, hi, eps):  # (3,) -> (3, 3): component, derivative order
         rows = []
         for i in range(3):
             pi = lambda s, i=i: ej.smooth_projection(s, lo[i], hi[i], eps[i])
@@ -221,47 +169,43 @@ def test_projection_matches_and_roundoff_bound_holds(oracle, bounds, rng):
             rows.append(jnp.stack([pi(t[i]), d1(t[i]), jax.grad(d1)(t[i])]))
         return jnp.stack(rows)
 
-    jax_vals = np.asarray(jax_projection(jnp.asarray(th)))
+    jax_vals = np.asarray(jax_projection(jnp.asarray(th), *(jnp.asarray(a) for a in
+                                                            (bounds.theta_min, bounds.theta_max, bounds.eps_theta))))
     params = sl.params_from(ej.PlantParams(), ej.ARCGains(), bounds, ej.ARC)
     mine = sl.projection_values(th, params)
     err = np.abs(jax_vals - mine)
-    bound = _projection_roundoff(th, bounds)
-    # inside Omega and past the band both are exact up to the value's own rounding
-    np.testing.assert_array_less(err, bound + 2 * np.finfo(float).eps * np.abs(mine) + 1e-300)
+    # a few ulps each (the oracle's pi itself is a power-basis sum: up to ~7 eps off, against the
+    # exact value at the same theta_hat); exact zeros (pi'' inside Omega_theta, pi' and pi'' past
+    # the band) must match exactly
+    np.testing.assert_array_less(err, 16 * np.finfo(float).eps * np.abs(mine) + 1e-300)
     assert oracle.pi_order == sl.PI_ORDER == 2  # u contains pi'' (design notes: pi must be at least C^2)
-    in_band = bound[..., 1] > 0
-    print(f"\nprojection: max |pi' error| in the band {err[..., 1][in_band].max():.2e} "
-          f"(max relative {np.max(err[..., 1][in_band] / np.abs(mine[..., 1][in_band])):.2e}); "
-          f"max error / round-off bound {np.max(err[bound > 0] / bound[bound > 0]):.3f}")
-    # the bound is needed: relative to pi', arc.py's pi' is far off near the band's outer end
-    assert np.max(err[..., 1][in_band] / np.abs(mine[..., 1][in_band])) > RTOL
+    in_band = _in_band(th, bounds)
+    rel = err[in_band] / np.abs(mine[in_band])
+    print("\nprojection in the bands: max relative error of pi, pi', pi'' "
+          + ", ".join(f"{e:.1e}" for e in rel.max(axis=0))
+          + f"; min |pi'| {np.abs(mine[in_band][:, 1]).min():.1e}")
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_symbolic_law_matches_autodiff_law(name, oracle, model, bounds):
     stats = compare_with_oracle(_production_law, CONFIGS[name], model, bounds, seed=SEEDS[name])
-    print(f"\n{name}: " + "; ".join(f"{q}: rel {s['rel']:.1e}, rel outside band {s['rel_outside_band']:.1e} "
-                                   f"({s['outside_count']} states), err/tol {s['ratio']:.3f}, allowance/|q| "
-                                   f"q90 {s['allowance_q90']:.1e} max {s['allowance_max']:.1e}"
-                                   for q, s in stats.items()))
+    print(f"\n{name}: " + "; ".join(f"{q}: rel {s['rel']:.1e} (in a band {s['rel_in_band']:.1e}, "
+                                   f"{s['in_band_count']} states)" for q, s in stats.items()))
     for q, s in stats.items():
-        assert s["ratio"] <= 1.0, (q, s)
-        assert s["rel_outside_band"] <= RTOL, (q, s)  # where the allowance is zero: the raw tolerance
-        assert s["outside_count"] >= 200
-        assert s["allowance_q90"] <= RTOL, (q, s)     # the allowance is not vacuous: small at 90% of states
+        assert s["rel"] <= RTOL, (q, s)
+        assert s["in_band_count"] >= 200  # the bands, where pi' and pi'' are tiny, are exercised
 
 
 def test_lyapunov_V4_function_matches_oracle(oracle, model, bounds, rng):
     """ej.lyapunov_V4 (the differentiable V4 of tuning) equals the oracle's V4 (39)."""
-    x, xi, th, r = _random_states(rng, 256, model, bounds)
-    inside = np.clip(th, np.asarray(bounds.theta_min), np.asarray(bounds.theta_max))  # no band round-off here
+    x, xi, th, r = _random_states(rng, 256, model, bounds)  # estimates in the bands and past them too
     g = _random_gains(rng, 256)
     V4_fn = lambda x, xi, th, r, m, gg, b, c: (ej.lyapunov_V4(x, xi, th, r, m, gg, b, c),) * 3
-    V4 = batched(V4_fn)(x, xi, inside, r, g, model, bounds, ej.ARC)[2]
+    V4 = batched(V4_fn)(x, xi, th, r, g, model, bounds, ej.ARC)[2]
     params = sl.params_from(model, ej.ARCGains(), bounds, ej.ARC)
     params.update({k: v for k, v in g.items() if k not in ("gamma", "filter_pole")})
     params.update({f"gamma{i + 1}": g["gamma"][:, i] for i in range(3)})
-    np.testing.assert_allclose(np.asarray(V4), sl.symbolic_law(x, xi, inside, r, params)["V4"], rtol=RTOL)
+    np.testing.assert_allclose(np.asarray(V4), sl.symbolic_law(x, xi, th, r, params)["V4"], rtol=RTOL)
 
 
 def _ode_on_symbolic_law(plant, model, gains, bounds, d: float):
