@@ -17,8 +17,8 @@ Metrics are exact, not sampled:
   state only from accepted steps.  The current and V4 at a step's end come
   from the quadrature channels of the vector field there, which an FSAL
   solver has already evaluated.
-* A case is DIVERGED when |x_L - x_Ld| passes the threshold (a terminating
-  event), MAX_STEPS when the solver uses up its step budget: an integrator
+* A case is DIVERGED when |x_L - x_Ld| passes the threshold or a plant
+  state leaves any physical range (a terminating event), MAX_STEPS when the solver uses up its step budget: an integrator
   that cannot keep up is never reported as an unstable loop.
 """
 
@@ -49,6 +49,11 @@ a component is ``atol`` times its scale (theta_hat's scale is the width of
 Omega_theta).  x_L 1 cm, v 0.1 m/s, P_L 1 MPa; the reduced valve's Q_L
 (= A x 0.1 m/s) or the full valve's x_v 10 um, x_v' and x_v''; xi 1 mm s;
 the planning error e_d and its derivatives."""
+
+# A plant state beyond this many times its typical magnitude (STATE_SCALES) has
+# left any physical range: the loop has diverged (v 1e7 m/s, P_L 1e13 Pa).
+_ESCAPE = 1e8
+
 
 # quadrature channels appended to the loop state: their integrals and, read at a
 # step's end, their integrands (|u| and V4 for the maxima)
@@ -296,10 +301,15 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
         on = jnp.asarray(True)
         return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
-    def diverging(t, y, args, **kwargs):
-        return jnp.abs(y[0] - loop.ref(t)[0]) > dyn.e_max
+    scales = _scales(loop, s0)
 
-    atol = num.atol * jnp.concatenate([_scales(loop, s0), jnp.ones(_NQ, dtype)])
+    def diverging(t, y, args, **kwargs):
+        # or the plant's state escapes: an unstable fast mode (the valve) can run away
+        # long before x_L leaves the reference, and would otherwise exhaust the step budget
+        escaped = jnp.any(jnp.abs(y[:nx]) > _ESCAPE * scales[:nx])
+        return (jnp.abs(y[0] - loop.ref(t)[0]) > dyn.e_max) | escaped
+
+    atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
     y0 = jnp.concatenate([flat0, jnp.zeros(_NQ, dtype)])
     ts = jnp.asarray(save_ts, dtype) if keep else None
     # the current's peaks are refined (the valve's limit is checked against them)

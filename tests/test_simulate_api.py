@@ -108,10 +108,15 @@ def test_full_valve_and_pid(model, gains, bounds):
     assert full.x.shape[1] == 6 and bool(full.ok)
     reduced = _sim(model, gains, bounds, controller="arc-practical", t_final=0.1, save_every=50)
     assert float(jnp.max(jnp.abs(full.e1 - reduced.e1))) < 1e-4
-    # ... while the theory-conformant gains excite them (measured: diverges within
-    # 0.5 s at these defaults); either way the outcome is reported, never NaN
+    # ... while the theory-conformant gains excite them: the loop diverges (the README's
+    # "without the clip ... diverge"), reported as such, never as NaN
     theory = _sim(model, gains, bounds, valve="full", t_final=0.1, save_every=50)
-    assert np.all(np.isfinite(np.asarray(theory.x)))
+    assert int(theory.status) & int(ej.Status.DIVERGED) and np.all(np.isfinite(np.asarray(theory.x)))
+    # the default engine: the valve mode runs away at ~10 ms, long before x_L leaves the reference;
+    # it is DIVERGED (the state left any physical range), not an exhausted step budget
+    adaptive = ej.simulate(model, model, gains, bounds, REF, theta_hat0=ej.theta_from_plant(model), valve="full",
+                           t_final=0.5, ts=[0.5])
+    assert int(adaptive.status) == int(ej.Status.DIVERGED) and float(adaptive.metrics.t_end) < 0.05
     pid = ej.simulate(model, model, ej.PIDGains(), None, REF, theta_hat0=ej.theta_from_plant(model),
                       controller="pid", t_final=0.1, solver="rk4", dt=2e-5, save_every=50)
     assert bool(pid.ok) and bool(jnp.all(jnp.isnan(pid.V4)))
