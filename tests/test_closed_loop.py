@@ -97,6 +97,24 @@ def test_theorem1a_without_trajectory_initialization_uses_48(model, bounds, tune
     assert np.all(V4[:, 1] > 10 * np.asarray(tuned_gains.theorem_bound(np.asarray(sol.t)[:, 1])))
 
 
+@pytest.mark.parametrize("config", [ej.ARC, ej.DRC], ids=["ARC", "DRC"])
+def test_theorem1a_bound_holds_on_the_default_engine(config, model, gain_set, bounds):
+    # the default engine (Tsit5, error control) at the default and the tuned (kI = 96) gains, 0.5 s:
+    # max_V4_ratio is V4 / bound at every accepted step, the exact maxima of the engine's metrics
+    theta, theta_hat0, dist, x0 = _admissible_cases(jax.random.key(4), 32, bounds, model)
+
+    def one(theta, theta_hat0, dist, x0):
+        return ej.simulate(_plant_from_theta(model, theta), model, gain_set, bounds, REF, t_final=0.5,
+                           theta_hat0=theta_hat0, disturbance=dist, x0=x0, controller=config, ts=[0.5]).metrics
+
+    m = jax.jit(jax.vmap(one))(theta, theta_hat0, dist, x0)
+    assert np.all(np.asarray(m.status) == 0) and np.all(np.asarray(m.V4_0) == 0.0)
+    ratio = np.asarray(m.max_V4_ratio)
+    assert np.all(ratio <= 1.0), ratio.max()
+    # not vacuous: observed 0.045 (default gains) and 0.11 (tuned) at the worst of 32 cases
+    assert ratio.max() > 0.02, ratio.max()
+
+
 def test_theorem1b_arc_plateaus_far_below_drc_at_the_default_gamma(model, gains, bounds):
     # d~ = 0 (constant disturbance, the model's tanh friction), default Gamma, 4 s.  The plants carry
     # a real model error: |d_n| in [3, 10] m/s^2 and m at least 15 kg from the model's 40 kg, while
