@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .loop import _make_loop, flatten_state, unflatten_state
+from .plant import PRESSURE_LIMIT_FRACTION
 from .solution import CaseMetrics, Status
 
 __all__ = ["STATE_SCALES", "run_adaptive"]
@@ -238,7 +239,7 @@ def _status(sol, maxima: _Maxima) -> Array:
     other = (res != dfx.RESULTS.successful) & (res != dfx.RESULTS.event_occurred) & (
         res != dfx.RESULTS.max_steps_reached)
     flags = flags | jnp.where(other, int(Status.STEP_FAILED), 0)
-    flags = flags | jnp.where(maxima.max_pressure >= 1.0, int(Status.PRESSURE_LIMIT), 0)
+    flags = flags | jnp.where(maxima.max_pressure >= PRESSURE_LIMIT_FRACTION, int(Status.PRESSURE_LIMIT), 0)
     return flags.astype(jnp.int32)
 
 
@@ -453,7 +454,8 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     c, kept = jax.lax.scan(segment, c0, jnp.arange(n_control // S + 1))
     x_end = loop.to_physical(c.s.x)
     final_e = jnp.abs(x_end[0] - loop.ref(c.t_end)[0])
-    status = c.status | jnp.where(c.maxima.max_pressure >= 1.0, int(Status.PRESSURE_LIMIT), 0).astype(jnp.int32)
+    status = c.status | jnp.where(c.maxima.max_pressure >= PRESSURE_LIMIT_FRACTION, int(Status.PRESSURE_LIMIT),
+                                  0).astype(jnp.int32)
     metrics = _metrics(loop, c.q, c.maxima, final_e, c.t_end, status, c.n_steps, c.n_rejected)
     return metrics, (kept if keep else None)
 

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from .params import ARCGains, Bounds, PlantParams
-from .plant import friction, load_flow, load_flow_gain
+from .plant import MIN_DROP_FRACTION, friction, load_flow, load_flow_gain
 from .projection import smooth_projection
 
 __all__ = ["ARCConfig", "ARC", "DRC", "AC", "NOMINAL", "ARC_PRACTICAL", "arc_control", "lyapunov_V4"]
@@ -41,7 +41,7 @@ __all__ = ["ARCConfig", "ARC", "DRC", "AC", "NOMINAL", "ARC_PRACTICAL", "arc_con
 Array = Any
 
 # The controller divides by g3: keep its pressure drop at least this fraction of Ps.
-_MIN_DROP_FRACTION = 1e-6
+_MIN_DROP_FRACTION = MIN_DROP_FRACTION
 
 
 class ARCConfig(NamedTuple):

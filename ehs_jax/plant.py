@@ -58,6 +58,12 @@ def friction(v: Array, p: PlantParams, model: FrictionModel = "stribeck") -> Arr
     raise ValueError(f"friction model must be one of {FRICTION_MODELS}, got {model!r}")
 
 
+MIN_DROP_FRACTION = 1e-6
+"""The controller floors the orifice's pressure drop at this fraction of P_s (it divides by g3)."""
+PRESSURE_LIMIT_FRACTION = 1.0 - MIN_DROP_FRACTION
+"""|P_L| / P_s from which a run is flagged PRESSURE_LIMIT: there (3) ends and the floor takes over."""
+
+
 def load_flow_gain(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
     """g3(x3, x4) = kq sqrt(Ps - sgn(x_v) P_L) [m^2/s], the static valve gain of (7).
 

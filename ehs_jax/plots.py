@@ -118,7 +118,10 @@ def plot_V4_bound(results: Mapping[str, BatchResult], ax=None, percentiles=(50, 
             label = f"{name} V4 p{q}" if q < 100 else f"{name} V4 max"
             ax.plot(traj.t, np.percentile(V, q, axis=0), style, color=color, label=label)
         if not bound_drawn:
-            ax.plot(traj.t, traj.V4_bound, "k", lw=2, label="Theorem 1 A bound (ARC gains)")
+            bound = np.asarray(traj.V4_bound)
+            if bound.ndim == 2:  # per case: equal where V4(0) = 0 (trajectory initialization)
+                bound = bound[keep].max(axis=0)
+            ax.plot(traj.t, bound, "k", lw=2, label="Theorem 1 A bound (ARC gains)")
             bound_drawn = True
     ax.set_yscale("log")
     ax.set_xlabel("t [s]")

@@ -30,7 +30,7 @@ from .adaptive import run_adaptive
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig
 from .integrators import rk4_stability
 from .params import ARCGains, Bounds, PIDGains, PlantParams
-from .plant import FRICTION_MODELS
+from .plant import FRICTION_MODELS, PRESSURE_LIMIT_FRACTION
 from .precision import warn_if_not_x64
 from .loop import LoopState, _bind, _Dyn, _finite, _Loop, _Record, _Static
 from .solution import CaseMetrics, Solution, Status, diverged, failed
@@ -131,7 +131,7 @@ def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
         diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max))
         advance = live & ((status & Status.DIVERGED) == 0) & ~diverged
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
-        hit_pressure = jnp.abs(s_next.x[2]) >= dyn.plant.Ps
+        hit_pressure = jnp.abs(s_next.x[2]) >= PRESSURE_LIMIT_FRACTION * dyn.plant.Ps
         flags = jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
         t = jnp.asarray(k, dtype) * loop.control_dt
         updated = _accumulate(acc, rec, t, loop)
@@ -167,13 +167,15 @@ def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
 
 
 def _solution(st: _Static, dyn: _Dyn, metrics: CaseMetrics, kept: dict) -> Solution:
-    """Solution from a run's output; fields not kept are None.  t and V4_bound are per saved time."""
+    """Solution from a run's output; fields not kept are None.  t is per saved time, V4_bound per case and time."""
     if st.solver.adaptive and st.n_sub == 0:
         t = jnp.asarray(st.save_ts, dyn.x0.dtype)
     else:
         n_save = st.n_control // st.save_every
         t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
-    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t, metrics.V4_0)
+    # per case: V4_0 is (n,) when the metrics of a batch arrive here unmapped (run_batch)
+    V4_0 = metrics.V4_0 if jnp.ndim(metrics.V4_0) == 0 else metrics.V4_0[:, None]
+    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t, V4_0)
     fields = {f: kept.get(f) for f in _Record._fields}
     return Solution(t=t, V4_bound=bound, status=metrics.status, metrics=metrics, **fields)
 

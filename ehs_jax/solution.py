@@ -19,7 +19,10 @@ class Status(enum.IntFlag):
     engine, a state became non-finite): the closed loop left the reference.
     The run stops there and its metrics describe it up to then."""
     PRESSURE_LIMIT = 2
-    """|P_L| reached P_s at some accepted step (the valve flow model (3) breaks down there)."""
+    """|P_L| came within a millionth of P_s of P_s at some accepted step: the
+    valve flow model (3) ends there, and the law's flow gain g3, whose pressure
+    drop is floored at 1e-6 P_s, departs from the plant's (so the model (7)
+    behind Theorem 1 no longer holds)."""
     MAX_STEPS = 4
     """The adaptive solver used up its step budget (``max_steps``) before
     t_final: the run is cut short by the integrator, not by the closed loop.

@@ -81,6 +81,34 @@ def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle
     return out
 
 
+def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 16) -> dict:
+    """Theorem 1 A over a study: V4 <= bound (54) on every case where its assumptions hold.
+
+    The matched scenario samples theta in Omega_theta, |d~| <= delta_d (friction gap included) and
+    a constant theta; a case is outside the theorem when it is flagged PRESSURE_LIMIT (the model (7)
+    ends there) or failed.  Every clean case with max V4/bound > 1 is re-run under the tight
+    reference: a violation counts only if it survives there (fixed-step RK4 near |P_L| = P_s can
+    overshoot the bound without any flag).
+    """
+    status = np.asarray(res.metrics.status)
+    ratio = np.asarray(res.metrics.max_V4_ratio)
+    clean = status == 0
+    over = np.flatnonzero(clean & (ratio > 1.0))
+    out = {"n_clean": int(clean.sum()), "worst_clean_ratio": float(ratio[clean].max()) if clean.any() else None,
+           "excluded": {"pressure_limit": int(np.sum((status & int(ej.Status.PRESSURE_LIMIT)) != 0)),
+                        "failed": int(np.sum(np.asarray(res.metrics.failed)))},
+           "n_over": int(over.size), "over_cases": over.tolist(), "reference": REFERENCE, "still_violated": 0}
+    if over.size:
+        padded = np.resize(over, -(-over.size // block) * block)
+        again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
+                             t_settle=t_settle, chunk_size=block, **REFERENCE)
+        r_ref = np.asarray(again.metrics.max_V4_ratio[:over.size])
+        ok_ref = np.asarray(again.metrics.status[:over.size]) == 0
+        out["ratio_at_reference"] = r_ref.tolist()
+        out["still_violated"] = int(np.sum(ok_ref & (r_ref > 1.0)))
+    return out
+
+
 def _table(name: str, rows: dict) -> None:
     print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
@@ -158,7 +186,7 @@ def main(argv=None) -> dict:
         "unstable_recheck": "each controller's failed cases (DIVERGED or MAX_STEPS) re-run under the reference: "
                             "still_unstable of n diverge there too; the others are integrator artefacts",
     }, "scenarios": {}}
-    figures = []
+    figures, violated = [], []
     for s_name, scenario in SCENARIOS.items():
         save_dt = _save_dt(args.t_final, scenario)
         results, rows = {}, {}
@@ -170,6 +198,13 @@ def main(argv=None) -> dict:
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
                        "pressure_limit": summary["pressure_limit"], "worst_case": None, "wall_s": res.wall_s,
                        "unstable_recheck": _recheck_unstable(cases, res, c, setup, scenario, args.t_final, t_settle)}
+            if s_name == "matched" and c in ("arc", "drc"):
+                check = _theorem1a_check(cases, res, c, setup, scenario, args.t_final, t_settle)
+                rows[c]["theorem1a"] = check
+                print(f"{c}: Theorem 1 A on {check['n_clean']} clean cases, worst V4/bound "
+                      f"{check['worst_clean_ratio']}, {check['n_over']} over 1, {check['still_violated']} still "
+                      f"over at the reference")
+                violated.append((c, check["still_violated"]))
             results[c] = res
         if s_name in args.search_scenarios:
             for group in _search_groups(args.controllers):
@@ -195,6 +230,9 @@ def main(argv=None) -> dict:
         report["complete"] = s_name == list(SCENARIOS)[-1]
         write_json_atomic(args.out / "robustness.json", report)
     print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
+    broken = [(c, n) for c, n in violated if n]
+    if broken:
+        raise SystemExit(f"Theorem 1 A violated on clean matched cases (controller, count): {broken}")
     return report
 
 
