@@ -141,3 +141,47 @@ def test_full_valve_step_response_matches_closed_form():
         residue = p.valve_b0 * 0.01 / (rt * np.polyval(np.polyder(den), rt))
         xv = xv + (residue * np.exp(rt * t)).real
     np.testing.assert_allclose(sol.sol(t)[0], xv, rtol=1e-7, atol=1e-13)
+
+
+def test_coulomb_plant_through_velocity_and_spool_reversals_matches_scipy_with_events():
+    # sgn(v) and sgn(x_v) both switch in this run; SciPy restarts Radau at every switch (events),
+    # each piece with the signs frozen, so its reference is smooth on every piece.  RK4 steps
+    # across the switches (first order there).
+    p = ej.PlantParams()
+    u = lambda t: 0.006 * jnp.sin(2 * jnp.pi * 6.0 * t)
+    x0, T = np.array([0.0, 0.05, 1e6, 1e-5]), 0.2
+    f = jax.jit(lambda t, x: ej.plant_rhs(x, u(t), p, 0.0, friction_model="coulomb"))
+
+    @jax.jit
+    def frozen(t, x, sv, sx):
+        """The plant with sgn(v) = sv and sgn(x_v) = sx held (F_c sgn(v) and the orifice's sign)."""
+        F = p.Fc * sv
+        dP = p.theta3 * (-p.A * x[1] - p.Ctm * x[2] + p.kq * x[3] * jnp.sqrt(jnp.maximum(p.Ps - sx * x[2], 0.0)))
+        return jnp.stack([x[1], (p.A * x[2] - p.b * x[1] - F) / p.m, dP, (-x[3] + p.K * u(t)) / p.tau])
+
+    def run_rk4(n):
+        dt = T / n
+        body = lambda x, k: (ej.rk4_step(f, k.astype(x.dtype) * dt, x, dt), None)
+        return jax.lax.scan(body, jnp.asarray(x0), jnp.arange(n))[0]
+
+    t, x, signs, switches = 0.0, x0.copy(), np.sign(x0[[1, 3]]), 0
+    while t < T and switches < 100:
+        sv, sx = signs
+        events = [lambda t, x: x[1], lambda t, x: x[3]]
+        for ev, sign in zip(events, signs):
+            ev.terminal, ev.direction = True, -sign  # leaving the current sign only: no re-trigger at t0
+        sol = solve_ivp(lambda t, y: np.asarray(frozen(t, jnp.asarray(y), sv, sx)), (t, T), x, method="Radau",
+                        rtol=1e-11, atol=1e-13 * SCALE4, events=events)
+        assert sol.status in (0, 1)
+        t, x = sol.t[-1], sol.y[:, -1].copy()
+        for i, hit in enumerate(sol.t_events):
+            if hit.size:  # a transversal crossing: flip that sign and go on from the root
+                signs[i] = -signs[i]
+                switches += 1
+    assert t == T and switches >= 4, (t, switches, x)  # both v and x_v reverse, more than once
+    # the frozen-sign rhs is the plant's own wherever the signs are those of the state
+    y = jnp.asarray([0.0, -0.02, 5e5, 2e-5])
+    np.testing.assert_allclose(frozen(0.1, y, -1.0, 1.0), f(0.1, y), rtol=1e-14)
+    errors = [np.max(np.abs(np.asarray(run_rk4(n)) - x) / SCALE4) for n in (20_000, 80_000)]
+    # converges to the event-located reference across the 4 switches (observed 5.0e-6, then 7.1e-7)
+    assert errors[1] < 2e-6 and errors[1] < errors[0] / 2, errors
