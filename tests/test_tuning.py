@@ -159,7 +159,7 @@ def test_gains_json_roundtrip(tmp_path, gains):
 
 
 def test_heldout_summary_counts_unstable_cases():
-    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(12)),
+    m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(len(ej.CaseMetrics._fields) - 1)),
                        status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
     s = ej.heldout_summary(m)
     assert s["n_unstable"] == 1 and s["n"] == 3
@@ -172,7 +172,7 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     status = jnp.array([0, int(ej.Status.DIVERGED)], jnp.int32)
 
     def error(rms):
-        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(12)), status=status)._replace(rms_e=rms)
+        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(rms_e=rms)
         return loss.terms(m, gains, gains, 0.03)["error"]
 
     rms = jnp.array([2e-6, 5.0])
@@ -199,7 +199,7 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
 
 def test_peak_screen_term_and_options(gains):
     status = jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32)
-    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(12)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
+    m = ej.CaseMetrics(*(jnp.zeros(3) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(max_u=jnp.array([0.036, 0.02, 9.0]))
     terms = ej.PeakScreen(top_k=3, weight=10.0).terms(m, gains, gains, 0.03)
     # mean excess over the top_k, a diverged run's current excluded
     assert terms["screen_peak"] == pytest.approx(10.0 * (0.006 / 3) / 0.03) and terms["total"] == terms["screen_peak"]
@@ -229,7 +229,7 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
         def screen_run(flat, pool):
             diverged = np.isin(np.arange(4), [3] if float(flat[0]) == 0.0 else trial_diverges)
             status = jnp.where(jnp.asarray(diverged), int(ej.Status.DIVERGED), 0).astype(jnp.int32)
-            return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(12)), status=status)._replace(max_u=max_u)
+            return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(max_u=max_u)
 
         screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
         main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
