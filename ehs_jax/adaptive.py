@@ -18,8 +18,9 @@ Metrics are exact, not sampled:
   from the quadrature channels of the vector field there, which an FSAL
   solver has already evaluated.
 * A case is DIVERGED when |x_L - x_Ld| passes the threshold or a plant
-  state leaves any physical range (a terminating event), MAX_STEPS when the solver uses up its step budget: an integrator
-  that cannot keep up is never reported as an unstable loop.
+  state leaves any physical range (a terminating event), MAX_STEPS when
+  the solver uses up its step budget: an integrator that cannot keep up is
+  never reported as an unstable loop.
 """
 
 from __future__ import annotations

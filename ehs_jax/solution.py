@@ -117,7 +117,7 @@ class Solution(NamedTuple):
     t (n,) [s]; x (n, nx) true plant state; u (n,) applied current [A];
     e (n,) = x_L - x_Ld [m]; e1 (n,) = x_L - x1d [m] (x1d: filter output);
     x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
-    state; V4_bound (n,) Theorem 1 A bound; theta_hat (n, 3); z (n, 3) =
+    state; V4_bound (n,) Theorem 1 A bound (48) from metrics.V4_0; theta_hat (n, 3); z (n, 3) =
     (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
     int32 :class:`Status` bits; metrics :class:`CaseMetrics` (over the
     whole run, not only the saved points).  V4, V4_bound, z, u_a, u_s are
