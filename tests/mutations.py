@@ -67,15 +67,21 @@ MUTATIONS = {
 }
 
 
-def apply(name: str) -> None:
-    """Edit one function's source in its (imported) module; raise if the edit does not apply exactly once."""
+def _edited(name: str):
+    """(module, edited source of the function); ValueError if the edit does not apply exactly once."""
     m = MUTATIONS[name]
     module = importlib.import_module(m.module)
     source = textwrap.dedent(inspect.getsource(getattr(module, m.function)))
     if source.count(m.old) != 1:
         raise ValueError(f"mutation {name}: {m.old!r} occurs {source.count(m.old)} times in "
                          f"{m.module}.{m.function}; the mutation no longer matches the code")
-    exec(compile(source.replace(m.old, m.new), f"<mutation {name}>", "exec"), module.__dict__)
+    return module, source.replace(m.old, m.new)
+
+
+def apply(name: str) -> None:
+    """Edit one function's source in its (imported) module (every caller in the module sees it)."""
+    module, source = _edited(name)
+    exec(compile(source, f"<mutation {name}>", "exec"), module.__dict__)
 
 
 def _run(name: str | None, report: Path) -> dict:
@@ -119,11 +125,11 @@ def main(argv=None) -> int:
             print(f"{name:24s} {m.module}.{m.function}: {m.what}\n{'':24s}   {m.old!r} -> {m.new!r}")
         return 0
     names = args.only or list(MUTATIONS)
-    for name in names:  # fail fast if the code moved under a mutation
-        apply_check = MUTATIONS[name]
-        source = inspect.getsource(getattr(importlib.import_module(apply_check.module), apply_check.function))
-        if source.count(apply_check.old) != 1:
-            raise SystemExit(f"mutation {name} no longer matches {apply_check.module}.{apply_check.function}")
+    try:  # fail fast if the code moved under a mutation
+        for name in names:
+            _edited(name)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(args.jobs) as pool:
         jobs = {name: pool.submit(_run, name or None, Path(tmp) / f"{name or 'baseline'}.xml")
                 for name in [""] + names}
