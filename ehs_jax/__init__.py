@@ -7,7 +7,10 @@ Call :func:`enable_x64` once at program start; simulation is meant for float64.
 from .batch import MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult, Scenario, prepare_batch, run_batch, summarize
 from .benchmark import BENCHMARK_CONTROLLERS, Benchmark, benchmark_metrics, compare_controllers, default_benchmark
 from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig, arc_control, lyapunov_V4
-from .cases import DISTURBANCE_KINDS, Cases, Spreads, case_count, sample_cases
+from .cases import DISTURBANCE_KINDS, Cases, CylinderSpreads, Spreads, broadcast_cylinder, case_count, sample_cases
+from .cylinder import (CylinderParams, bulk_modulus, chamber_pressures, chamber_volumes, check_cylinder, load_pressure,
+                       natural_frequency, orifice_flow, plant_rhs_two_chamber, port_flows, specific_volume)
+from .loop import PLANTS
 from .grouping import Pilot
 from .devices import case_sharding, devices_dividing, per_device, use_compilation_cache, use_host_devices
 from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
@@ -33,7 +36,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     "MATCHED", "REALISTIC", "UNROLL_CASE_STEPS", "BatchResult", "Scenario", "prepare_batch", "run_batch", "summarize",
-    "DISTURBANCE_KINDS", "Cases", "Spreads", "case_count", "sample_cases", "MultisineDisturbance", "Pilot",
+    "DISTURBANCE_KINDS", "Cases", "CylinderSpreads", "Spreads", "broadcast_cylinder", "case_count", "sample_cases",
+    "CylinderParams", "bulk_modulus", "chamber_pressures", "chamber_volumes", "check_cylinder", "load_pressure",
+    "natural_frequency", "orifice_flow", "plant_rhs_two_chamber", "port_flows", "specific_volume", "PLANTS", "MultisineDisturbance", "Pilot",
     "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
     "CaseMetrics", "SearchBox", "WorstCase", "cases_from_unit", "worst_case_search",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",

@@ -201,8 +201,9 @@ def _safe_sqrt(x: Array) -> Array:
 def _scales(loop, s0) -> Array:
     """(n,) typical magnitudes of the raveled loop state (see :data:`STATE_SCALES`)."""
     sc, dtype = STATE_SCALES, s0.xi.dtype
-    x = [sc["x_L"], sc["v"], sc["P_L"]] + ([sc["x_v"], sc["x_v'"], sc["x_v''"]] if loop.st.valve == "full"
-                                          else [sc["Q_L"]])
+    pressures = [sc["P_L"]] * (2 if loop.st.plant == "two-chamber" else 1)  # P_L, or P1 and P2
+    x = [sc["x_L"], sc["v"], *pressures] + ([sc["x_v"], sc["x_v'"], sc["x_v''"]] if loop.st.valve == "full"
+                                            else [sc["Q_L"]])
     b = loop.dyn.bounds
     width = (jnp.asarray(b.theta_max) - jnp.asarray(b.theta_min)) if b is not None else jnp.ones(3, dtype)
     return jnp.concatenate([jnp.asarray(x, dtype), jnp.asarray([sc["xi"]], dtype), jnp.asarray(width, dtype),
@@ -299,7 +300,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     def monitor(t, y, f):
         x = loop.to_physical(y[:nx])
         e = x[0] - loop.ref(t)[0]
-        values = _Maxima(jnp.abs(e), f[n + _ABS_U], loop.bound_ratio(t, f[n + _V4]), jnp.abs(x[2]) / dyn.plant.Ps)
+        values = _Maxima(jnp.abs(e), f[n + _ABS_U], loop.bound_ratio(t, f[n + _V4]), loop.force_ratio(x))
         on = jnp.asarray(True)
         return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
@@ -379,7 +380,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         def monitor(t, y, f):
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
-            values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, jnp.abs(x[2]) / dyn.plant.Ps)
+            values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
             return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
         return dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(solver, monitor), t0, t0 + Ts, dt0,
@@ -392,7 +393,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         s = c.s
         t = jnp.asarray(k, dtype) * Ts
         r = loop.r(t, s.ed)
-        meas = loop.to_physical(s.x)[:4] + loop.noise(k)
+        meas = loop.measure(s.x) + loop.noise(k)
         u, thd, law = loop.control(meas, s.xi, s.theta_hat, r)
         rec = loop.record(t, s, r, u, law)
         sol = plant_solve(t, s.x, u)
@@ -403,7 +404,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         u2, excess2, sat, abs_u = _u_channels(loop, u)
         interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts])
         at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
-                             jnp.abs(rec.x[2]) / dyn.plant.Ps)
+                             loop.force_ratio(rec.x))
         live = (k < n_control) & ((c.status & failed_bits) == 0)
         diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > dyn.e_max)
         ok = sol.result == dfx.RESULTS.successful

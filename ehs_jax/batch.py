@@ -33,7 +33,8 @@ from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
 from .devices import per_device
 from .grouping import Pilot
-from .loop import _Dyn, _Record, _Static
+from .cylinder import CylinderParams, check_cylinder
+from .loop import PLANTS, _Dyn, _Record, _Static, physical_x0
 from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep
 
@@ -52,6 +53,9 @@ class Scenario(NamedTuple):
     """How the true loop departs from the design model; static configuration.
 
     valve: "reduced" (5) or "full" (4, unmodeled third-order dynamics).
+    plant: "paper" (the load-pressure model (6)) or "two-chamber" (chamber
+      pressures, signed port flows, entrained air: :mod:`ehs_jax.cylinder`),
+      with each case's :attr:`Cases.cylinder`.
     plant_friction: "stribeck" (default), "tanh", or "coulomb" (solver "rk4" only).
     u_max: valve current saturation [A], or None.
     control_dt: ZOH sampling period [s] of a digital controller, or None (continuous).
@@ -65,11 +69,14 @@ class Scenario(NamedTuple):
     control_dt: float | None = None
     position_noise: float = 0.0
     pressure_noise: float = 0.0
+    plant: str = "paper"
 
     def options(self) -> dict:
-        """The :func:`ehs_jax.simulate` options of this scenario."""
+        """The :func:`ehs_jax.simulate` options of this scenario (with the default cylinder)."""
+        if self.plant not in PLANTS:
+            raise ValueError(f"Scenario.plant must be one of {PLANTS}, got {self.plant!r}")
         opts = dict(valve=self.valve, plant_friction=self.plant_friction, u_max=self.u_max,
-                    control_dt=self.control_dt)
+                    control_dt=self.control_dt, cylinder=CylinderParams() if self.plant == "two-chamber" else None)
         if self.position_noise or self.pressure_noise:
             opts["noise_std"] = (self.position_noise, 0.0, self.pressure_noise, 0.0)
         return opts
@@ -79,9 +86,10 @@ MATCHED = Scenario()
 """The paper's assumptions: reduced valve, continuous control, bounded d~
 (the true plant's Stribeck friction within delta_d of the controller's model)."""
 REALISTIC = Scenario("realistic", valve="full", plant_friction="stribeck", u_max=0.03, control_dt=5e-4,
-                     position_noise=1e-6, pressure_noise=7e3)
-"""Full-order valve, Stribeck friction, |u| <= 30 mA, 2 kHz ZOH control,
-1 um RMS position noise and 0.1 % of Ps = 7 kPa RMS pressure noise."""
+                     position_noise=1e-6, pressure_noise=7e3, plant="two-chamber")
+"""The two-chamber cylinder with the full-order valve, Stribeck friction,
+|u| <= 30 mA, 2 kHz ZOH control, 1 um RMS position noise and 0.1 % of
+Ps = 7 kPa RMS pressure noise."""
 
 
 class BatchResult(NamedTuple):
@@ -147,10 +155,9 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
 
 def _case_dyn(st: _Static, dyn: _Dyn, case: Cases) -> _Dyn:
     """The traced inputs of one case: the shared ones of dyn with the case's own."""
-    x0 = jnp.asarray(case.x0, dyn.x0.dtype)
-    if st.valve == "full":
-        x0 = jnp.concatenate([x0, jnp.zeros(2, x0.dtype)])
-    return dyn._replace(plant=case.plant, dist=_tree.partition(case.disturbance)[0], x0=x0,
+    cylinder = case.cylinder if st.plant == "two-chamber" else None
+    x0 = physical_x0(jnp.asarray(case.x0, dyn.x0.dtype), st, case.plant, cylinder)
+    return dyn._replace(plant=case.plant, cylinder=cylinder, dist=_tree.partition(case.disturbance)[0], x0=x0,
                         theta_hat0=case.theta_hat0, beta_drift=case.beta_drift,
                         noise_key=case.noise_key if st.noisy else None)
 
@@ -202,6 +209,12 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
         dt = setup.dt
     c0 = cases.case(0)
     opts = scenario.options()
+    if opts["cylinder"] is not None:
+        if cases.cylinder is None:
+            raise ValueError(f"scenario {scenario.name!r} simulates the two-chamber plant, but these Cases carry no "
+                             "cylinder: draw them with ehs_jax.sample_cases, or set Cases.cylinder")
+        check_cylinder(cases.cylinder, cases.plant)  # every case's
+        opts["cylinder"] = c0.cylinder
     if "noise_std" in opts:
         opts["noise_key"] = c0.noise_key
     keep = () if save_every is None and save_dt is None else _trajectory_fields(fields)

@@ -16,15 +16,19 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import _validation as v
+from .cylinder import CylinderParams
 from .disturbances import MultisineDisturbance
 from .params import Bounds, PlantParams, theta_from_plant
 
-__all__ = ["Cases", "Spreads", "sample_cases", "DISTURBANCE_KINDS", "case_count"]
+__all__ = ["Cases", "Spreads", "CylinderSpreads", "sample_cases", "DISTURBANCE_KINDS", "case_count",
+           "broadcast_cylinder"]
 
 Array = Any
 
@@ -46,6 +50,27 @@ class Spreads(NamedTuple):
     Ps: float = 0.0
 
 
+class CylinderSpreads(NamedTuple):
+    """Relative half-widths of the two-chamber cylinder's uniform spreads (:class:`~ehs_jax.CylinderParams`).
+
+    split: the chambers' volumes at the centre, V1_0 = (1 + s) V and
+      V2_0 = (1 - s) V with s uniform in [-split, split] and V the nominal
+      (V1_0 + V2_0)/2: the total, hence the paper's theta3 = 4 beta_e / Vt,
+      stays the drawn one; the asymmetry is unmodeled.
+    C_in, C_ext, air_fraction: e.g. 0.5 draws each in [0.5, 1.5] x nominal.
+    alpha: the area ratio, alpha (1 + [-alpha, alpha]) (default 0: the paper's double rod).
+
+    Defaults: +-10 % volume split, leakages and air content within a factor
+    [0.5, 1.5] of nominal (seal wear, oil condition), alpha exact.
+    """
+
+    split: float = 0.1
+    C_in: float = 0.5
+    C_ext: float = 0.5
+    air_fraction: float = 0.5
+    alpha: float = 0.0
+
+
 class Cases(NamedTuple):
     """A batch of n uncertainty cases (leading axis n on every leaf).
 
@@ -55,6 +80,8 @@ class Cases(NamedTuple):
     theta_hat0: (n, 3) initial estimates.
     beta_drift: (n,) relative drift rate of beta_e [1/s] (beta_e(t) = beta_e (1 + beta_drift t)).
     noise_key: (n,) PRNG keys of the measurement noise.
+    cylinder: :class:`~ehs_jax.CylinderParams`, fields (n,): the two-chamber
+      cylinder, used by scenarios with ``plant="two-chamber"`` (None: none drawn).
     """
 
     plant: PlantParams
@@ -63,6 +90,7 @@ class Cases(NamedTuple):
     theta_hat0: Array
     beta_drift: Array
     noise_key: Array
+    cylinder: CylinderParams | None = None
 
     @property
     def n(self) -> int:
@@ -98,6 +126,26 @@ def case_count(cases: Cases) -> int:
     return int(n)
 
 
+def broadcast_cylinder(cyl: CylinderParams, n: int) -> CylinderParams:
+    """cyl with every field broadcast to (n,)."""
+    dtype = jnp.result_type(float)
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(jnp.asarray(a, dtype), (n,)), cyl)
+
+
+def _sample_cylinder(key, n, cyl: CylinderParams, sp: CylinderSpreads) -> CylinderParams:
+    k_split, k_in, k_ext, k_air, k_alpha = jax.random.split(key, 5)
+    mean = 0.5 * (jnp.asarray(cyl.V1_0) + jnp.asarray(cyl.V2_0))
+    s = _uniform(k_split, n, -sp.split, sp.split)
+    drawn = dict(V1_0=mean * (1.0 + s), V2_0=mean * (1.0 - s), C_in=_spread(k_in, n, cyl.C_in, sp.C_in),
+                 C_ext=_spread(k_ext, n, cyl.C_ext, sp.C_ext),
+                 air_fraction=_spread(k_air, n, cyl.air_fraction, sp.air_fraction),
+                 alpha=_spread(k_alpha, n, cyl.alpha, sp.alpha))
+    base = broadcast_cylinder(cyl, n)
+    if sp.split == 0:  # keep the nominal V1_0 and V2_0 (possibly unequal)
+        drawn.update(V1_0=base.V1_0, V2_0=base.V2_0)
+    return dataclasses.replace(base, **drawn)
+
+
 def _uniform(key, n, lo, hi):
     return jax.random.uniform(key, (n,), minval=lo, maxval=hi, dtype=jnp.result_type(float))
 
@@ -125,7 +173,7 @@ def _tones(key, n, n_tones, kind, budget, band):
     return amplitude, omega, phase
 
 
-def _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0, drift):
+def _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0, drift, cylinder_spreads):
     if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
     if disturbance not in DISTURBANCE_KINDS:
@@ -135,9 +183,10 @@ def _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0
     lo, hi = (float(b) for b in band)
     if not 0 < lo < hi:
         raise ValueError(f"band must be (omega_min, omega_max) with 0 < min < max [rad/s], got {band!r}")
-    for name, rel in spreads._asdict().items():
-        if not 0 <= rel < 1:
-            raise ValueError(f"Spreads.{name} must be in [0, 1), got {rel!r}")
+    for kind, sp in (("Spreads", spreads), ("CylinderSpreads", cylinder_spreads)):
+        for name, rel in sp._asdict().items():
+            if not 0 <= rel < 1:
+                raise ValueError(f"{kind}.{name} must be in [0, 1), got {rel!r}")
     v.nonnegative("x0_spread", x0_spread)
     v.shape("x0_spread", x0_spread, (4,))
     v.nonnegative("drift", drift)
@@ -148,7 +197,9 @@ def _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0
 def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds: Bounds | None = None,
                  disturbance: str = "mixed", n_tones: int = 8, band=(2.0, 20.0),
                  amplitude: float | None = None, spreads: Spreads = Spreads(),
-                 x0_spread=(2e-3, 0.02, 2e5, 0.0), theta_hat0="random", drift: float = 0.0) -> Cases:
+                 x0_spread=(2e-3, 0.02, 2e5, 0.0), theta_hat0="random", drift: float = 0.0,
+                 cylinder: CylinderParams | None = None,
+                 cylinder_spreads: CylinderSpreads = CylinderSpreads()) -> Cases:
     """Draw n uncertainty cases.
 
     Args:
@@ -173,6 +224,10 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
         theta with d_n = 0) or a (3,) array used for every case.
       drift: half-width of the uniform relative drift rate of beta_e [1/s]
         (oil temperature); 0 keeps beta_e constant.
+      cylinder: the nominal two-chamber cylinder (default
+        :class:`~ehs_jax.CylinderParams`); each case draws its own by
+        ``cylinder_spreads`` (:class:`CylinderSpreads`), on a stream of its
+        own: the other fields are the same with or without it.
     Returns:
       :class:`Cases` with leading axis n.
     Raises:
@@ -180,7 +235,10 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
     """
     model = PlantParams() if model is None else model
     bounds = Bounds() if bounds is None else bounds
-    _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0, drift)
+    _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0, drift, cylinder_spreads)
+    cylinder = CylinderParams() if cylinder is None else cylinder
+    if not isinstance(cylinder, CylinderParams):
+        raise ValueError(f"cylinder must be an ehs_jax.CylinderParams, got {type(cylinder).__name__}")
     n = int(n)
     keys = jax.random.split(key, 13)
     lo, hi = jnp.asarray(bounds.theta_min), jnp.asarray(bounds.theta_max)
@@ -220,4 +278,5 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
         th0 = jnp.broadcast_to(jnp.asarray(theta_hat0, half.dtype), (n, 3))
     beta_drift = _uniform(keys[11], n, -drift, drift) if drift > 0 else jnp.zeros(n, half.dtype)
     noise_key = jax.random.split(keys[12], n)
-    return Cases(plant, dist, x0, th0, beta_drift, noise_key)
+    cyl = _sample_cylinder(jax.random.fold_in(key, 13), n, cylinder, cylinder_spreads)
+    return Cases(plant, dist, x0, th0, beta_drift, noise_key, cyl)

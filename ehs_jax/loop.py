@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from . import _tree
 from .arc import _MIN_DROP_FRACTION, ARCConfig, arc_control
+from .cylinder import CylinderParams, chamber_pressures, load_pressure, plant_rhs_two_chamber
 from .integrators import rk4_step
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .pid import pid_control
@@ -29,7 +30,7 @@ Array = Any
 class LoopState(NamedTuple):
     """Integrated closed-loop state."""
 
-    x: Array          # (nx,) plant state, nx = 4 (reduced valve) or 6 (full valve)
+    x: Array          # (nx,) integrated plant coordinates (see _Loop.to_physical)
     xi: Array         # () integral of the tracking error seen by the controller [m s]
     theta_hat: Array  # (3,) parameter estimates
     ed: Array         # (4,) planning error x1d - x_Ld and derivatives (trajectory filter)
@@ -46,6 +47,15 @@ class _Record(NamedTuple):
     z: Array
     u_a: Array
     u_s: Array
+
+
+PLANTS = ("paper", "two-chamber")
+"""The true plant's cylinder models: the paper's load-pressure (6), or two chambers (:mod:`ehs_jax.cylinder`)."""
+
+
+def state_size(valve: str, plant: str) -> int:
+    """Size of the physical plant state (x_L, v, P_L | P1, P2, x_v[, x_v', x_v''])."""
+    return (4 if valve == "reduced" else 6) + (plant == "two-chamber")
 
 
 @dataclass(frozen=True)
@@ -68,6 +78,11 @@ class _Static:
     checkpoint: bool = False  # rematerialize steps and segments in reverse mode (bounded memory)
     partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
     save_ts: tuple = ()       # saved times of an adaptive continuous-control run [s]
+    plant: str = "paper"      # "paper" (load pressure, (6)) | "two-chamber" (ehs_jax.cylinder)
+
+    @property
+    def nx(self) -> int:
+        return state_size(self.valve, self.plant)
 
     @property
     def stages(self) -> str:
@@ -91,6 +106,7 @@ class _Dyn(NamedTuple):
     beta_drift: Array  # relative drift rate of beta_e [1/s]
     t_settle: Array    # start of the e metrics [s]
     u_limit: Array     # current counted by sat_frac [A]
+    cylinder: CylinderParams | None = None  # the two-chamber plant's own parameters
 
 
 class _Loop(NamedTuple):
@@ -157,29 +173,64 @@ class _Loop(NamedTuple):
             u = jnp.clip(u, -d.u_max, d.u_max)
         return (u,) + out
 
+    @property
+    def _xv(self) -> int:
+        """Index of x_v in the plant state."""
+        return 4 if self.st.plant == "two-chamber" else 3
+
+    def load_pressure(self, x):
+        """P_L [Pa] of a plant state (physical or integrated: the pressures are the same)."""
+        if self.st.plant == "two-chamber":
+            return load_pressure(x[2], x[3], self.dyn.cylinder)
+        return x[2]
+
+    @property
+    def stall_pressure(self):
+        """The load pressure at which the valve passes no flow into the loaded chamber [Pa]."""
+        if self.st.plant == "two-chamber":
+            return self.dyn.plant.Ps - self.dyn.cylinder.P_r
+        return self.dyn.plant.Ps
+
+    def force_ratio(self, x):
+        """|P_L| / stall pressure of a plant state: the fraction of the actuator's stall force in use."""
+        return jnp.abs(self.load_pressure(x)) / self.stall_pressure
+
+    def measured(self, x):
+        """(x_L, v, P_L, x_v) of a physical plant state: what the controller measures."""
+        if self.st.plant == "paper":
+            return x[:4]
+        return jnp.stack([x[0], x[1], self.load_pressure(x), x[self._xv]])
+
+    def measure(self, xs):
+        """:meth:`measured` from the integrated coordinates."""
+        return self.measured(self.to_physical(xs))
+
     # With the reduced valve the loop integrates q = Q_L in place of x_v.  The ARC
     # law's u jumps where x_v changes sign (g3 does), so x_v' is discontinuous
     # there, but Q_L' = dQ_L/dx3 x3' + g3 x_v' is continuous: in these
     # coordinates RK4 keeps its order across valve reversals.  q takes the
     # pressure drop floored as the law's g3 does (a millionth of Ps), so it
     # stays invertible past the pressure limit, where the plant's flow is 0
-    # but the spool still moves: there q = kq sqrt(floor) x_v.
+    # but the spool still moves: there q = kq sqrt(floor) x_v.  The two-chamber
+    # plant takes the same q of its load pressure: the law's jump is the same.
     def _coordinate(self, P_L, x_v):
         p = self.dyn.plant
         return load_flow(P_L, x_v, p, _MIN_DROP_FRACTION * p.Ps)
 
     def to_physical(self, xs):
-        """Integrated plant coordinates -> (x_L, v, P_L, x_v[, x_v', x_v''])."""
+        """Integrated plant coordinates -> the physical state (x_L, v, P_L | P1, P2, x_v[, x_v', x_v''])."""
         if self.st.valve == "full":
             return xs
         p = self.dyn.plant
-        g3 = load_flow_gain(xs[2], xs[3], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(q) = sgn(x_v)
-        return xs.at[3].set(xs[3] / g3)
+        i = self._xv
+        g3 = load_flow_gain(self.load_pressure(xs), xs[i], p, _MIN_DROP_FRACTION * p.Ps)  # sgn(q) = sgn(x_v)
+        return xs.at[i].set(xs[i] / g3)
 
     def from_physical(self, x):
         if self.st.valve == "full":
             return x
-        return x.at[3].set(self._coordinate(x[2], x[3]))
+        i = self._xv
+        return x.at[i].set(self._coordinate(self.load_pressure(x), x[i]))
 
     def plant_at(self, t) -> PlantParams:
         """The true plant at time t: beta_e(t) = beta_e (1 + beta_drift t) when drifting."""
@@ -193,16 +244,22 @@ class _Loop(NamedTuple):
         x = self.to_physical(xs)
         d = 0.0 if self.dist is None else self.dist(t, x)
         p = self.plant_at(t)
+        if self.st.plant == "two-chamber":
+            dx = plant_rhs_two_chamber(x, u, p, self.dyn.cylinder, d, friction_model=self.st.plant_friction)
+        elif self.st.valve == "full":
+            dx = plant_rhs_full(x, u, p, d, self.st.plant_friction)
+        else:
+            dx = plant_rhs(x, u, p, d, self.st.plant_friction)
         if self.st.valve == "full":
-            return plant_rhs_full(x, u, p, d, self.st.plant_friction)
-        dx = plant_rhs(x, u, p, d, self.st.plant_friction)
-        _, dq = jax.jvp(self._coordinate, (x[2], x[3]), (dx[2], dx[3]))
-        return dx.at[3].set(dq)
+            return dx
+        i = self._xv
+        _, dq = jax.jvp(lambda xx: self._coordinate(self.load_pressure(xx), xx[i]), (x,), (dx,))
+        return dx.at[i].set(dq)
 
     def rhs(self, t, s: LoopState, noise=0.0):
         """Continuous-time closed loop: (dS/dt, record at (t, s))."""
         r = self.r(t, s.ed)
-        meas = self.to_physical(s.x)[:4] + noise
+        meas = self.measure(s.x) + noise
         u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
         ds = LoopState(self.plant_rhs(t, s.x, u), meas[0] - r[0], thd, self.ed_dot(s.ed))
         return ds, self.record(t, s, r, u, law)
@@ -220,7 +277,7 @@ class _Loop(NamedTuple):
             return rk4_step(lambda tt, ss: self.rhs(tt, ss, self.noise(k)), t, s, self.st.dt, has_aux=True,
                             stages=self.st.stages)
         r = self.r(t, s.ed)
-        meas = self.to_physical(s.x)[:4] + self.noise(k)
+        meas = self.measure(s.x) + self.noise(k)
         u, thd, law = self.control(meas, s.xi, s.theta_hat, r)
 
         def substep(x, j):
@@ -244,12 +301,26 @@ def _make_loop(st: _Static, dyn: _Dyn) -> _Loop:
     return loop
 
 
+def physical_x0(x0: Array, st: _Static, plant: PlantParams, cylinder: CylinderParams | None) -> Array:
+    """The (nx,) physical initial plant state from x0: (nx,) as is, or (4,) (x_L, v, P_L, x_v).
+
+    From (4,) the valve's higher derivatives start at 0 and the two-chamber
+    plant's pressures at the valve's null for P_L (:func:`ehs_jax.chamber_pressures`).
+    """
+    if x0.shape[-1] == st.nx:
+        return x0
+    x_L, v, P_L, x_v = x0[0], x0[1], x0[2], x0[3]
+    zero = jnp.zeros_like(x_L)
+    head = [x_L, v, *chamber_pressures(P_L, plant, cylinder)] if st.plant == "two-chamber" else [x_L, v, P_L]
+    return jnp.stack(head + [x_v] + ([zero, zero] if st.valve == "full" else []))
+
+
 def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopState]:
     """The closed loop for one configuration, and its initial state."""
     loop = _make_loop(st, dyn)
     x0 = dyn.x0
     if st.law != "pid" and init_trajectory:
-        ed0 = initial_planning_error(x0[:4], dyn.theta_hat0, loop.ref(jnp.zeros((), x0.dtype)), dyn.model,
+        ed0 = initial_planning_error(loop.measured(x0), dyn.theta_hat0, loop.ref(jnp.zeros((), x0.dtype)), dyn.model,
                                      dyn.bounds)
     else:
         ed0 = jnp.zeros(4, x0.dtype)
@@ -260,7 +331,7 @@ def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopSta
         # (48) starts from V4(0) of the true (noise-free) initial state.  With trajectory
         # initialization V4(0) = 0 by construction (Lemma 4) and stays exactly 0: the
         # round-off of a computed V4(0) would make V4/bound at t = 0 a ratio of round-offs.
-        V4_0 = loop.control(x0[:4], s0.xi, s0.theta_hat, loop.r(jnp.zeros((), x0.dtype), ed0))[2][0]
+        V4_0 = loop.control(loop.measured(x0), s0.xi, s0.theta_hat, loop.r(jnp.zeros((), x0.dtype), ed0))[2][0]
         loop = loop._replace(V4_0=V4_0)
     return loop, s0
 

@@ -32,7 +32,8 @@ from .integrators import rk4_stability
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .plant import FRICTION_MODELS, PRESSURE_LIMIT_FRACTION
 from .precision import warn_if_not_x64
-from .loop import LoopState, _bind, _Dyn, _finite, _Loop, _Record, _Static
+from .cylinder import CylinderParams, check_cylinder
+from .loop import LoopState, _bind, _Dyn, _finite, _Loop, _Record, _Static, physical_x0, state_size
 from .solution import CaseMetrics, Solution, Status, diverged, failed
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, resolve_solver
 
@@ -72,7 +73,7 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
                 jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
                 acc.sum_u2 + rec.u ** 2, acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype),
                 acc.sum_excess2 + jnp.maximum(abs_u - dyn.u_limit, 0.0) ** 2, acc.n_all + 1.0,
-                jnp.maximum(acc.max_ratio, ratio), jnp.maximum(acc.max_pressure, jnp.abs(rec.x[2]) / dyn.plant.Ps),
+                jnp.maximum(acc.max_ratio, ratio), jnp.maximum(acc.max_pressure, loop.force_ratio(rec.x)),
                 abs_e)
 
 
@@ -131,7 +132,7 @@ def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
         diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max))
         advance = live & ((status & Status.DIVERGED) == 0) & ~diverged
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
-        hit_pressure = jnp.abs(s_next.x[2]) >= PRESSURE_LIMIT_FRACTION * dyn.plant.Ps
+        hit_pressure = loop.force_ratio(s_next.x) >= PRESSURE_LIMIT_FRACTION
         flags = jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
         t = jnp.asarray(k, dtype) * loop.control_dt
         updated = _accumulate(acc, rec, t, loop)
@@ -251,6 +252,7 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
              disturbance: Callable | None = None, x0: Array | None = None,
              controller: str | ARCConfig = "arc", valve: str = "reduced",
+             cylinder: CylinderParams | None = None,
              plant_friction: str = "stribeck", u_max: Array | None = None,
              control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True,
@@ -273,6 +275,8 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         raise ValueError("plant and model must be PlantParams")
     if valve not in ("reduced", "full"):
         raise ValueError(f"valve must be 'reduced' or 'full', got {valve!r}")
+    if cylinder is not None:
+        check_cylinder(cylinder, plant)
     if plant_friction not in FRICTION_MODELS:
         raise ValueError(f"plant_friction must be one of {FRICTION_MODELS}, got {plant_friction!r}")
     if not callable(ref):
@@ -307,17 +311,17 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         save_every, save_ts = _save_grid(t_final, step * max(n_sub, 1), n_control, save_every, save_dt, ts)
 
     dtype = jnp.result_type(float)
-    nx = 6 if valve == "full" else 4
+    plant_kind = "paper" if cylinder is None else "two-chamber"
+    nx = state_size(valve, plant_kind)
     theta_hat0 = jnp.asarray(theta_hat0, dtype)
     if theta_hat0.shape != (3,):
         raise ValueError(f"theta_hat0 must have shape (3,), got {theta_hat0.shape}")
     if x0 is None:
-        x0 = jnp.zeros(nx, dtype)
+        x0 = jnp.zeros(4, dtype)  # rest: P_L = 0 (two-chamber: at the valve null)
     x0 = jnp.asarray(x0, dtype)
-    if x0.shape == (4,) and nx == 6:
-        x0 = jnp.concatenate([x0, jnp.zeros(2, dtype)])
-    if x0.shape != (nx,):
-        raise ValueError(f"x0 must have shape (4,) or ({nx},) for the {valve} valve, got {x0.shape}")
+    if x0.shape not in ((4,), (nx,)):
+        raise ValueError(f"x0 must have shape (4,) (x_L, v, P_L, x_v) or ({nx},) for the {valve} valve"
+                         f"{' and the two-chamber plant' if cylinder is not None else ''}, got {x0.shape}")
     noisy = noise_std is not None
     if noisy:
         noise_std = jnp.broadcast_to(jnp.asarray(noise_std, dtype), (4,))
@@ -336,13 +340,14 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         u_limit = np.inf if u_max is None else u_max
     st = _Static("pid" if is_pid else "arc", valve, plant_friction, numerics, t_final, step, n_control, n_sub,
                  save_every, u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
-                 keep=_Record._fields, save_ts=save_ts)
+                 keep=_Record._fields, save_ts=save_ts, plant=plant_kind)
+    x0 = physical_x0(x0, st, plant, cylinder)
     dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
                theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
                noise_std if noisy else None, noise_key if noisy else None,
                jnp.asarray(divergence_threshold, dtype),
                jnp.asarray(0.0 if beta_drift is None else beta_drift, dtype),
-               jnp.asarray(t_settle, dtype), jnp.asarray(u_limit, dtype))
+               jnp.asarray(t_settle, dtype), jnp.asarray(u_limit, dtype), cylinder)
     if check_dt and not numerics.adaptive and not _is_traced(dyn):
         _check_rk4_stability(st, bool(init_trajectory), dyn)
     return st, bool(init_trajectory), dyn
@@ -353,7 +358,7 @@ def _linear_modes_impl(st: _Static, init_trajectory: bool, dyn: _Dyn):
     loop, s0 = _bind(st, dyn, init_trajectory)
     if loop.sampled:
         r = loop.r(0.0, s0.ed)
-        u = loop.control(loop.to_physical(s0.x)[:4], s0.xi, s0.theta_hat, r)[0]
+        u = loop.control(loop.measure(s0.x), s0.xi, s0.theta_hat, r)[0]
         return jax.jacfwd(lambda x: loop.plant_rhs(0.0, x, u))(s0.x)
     flat, unravel = ravel_pytree(s0)
     return jax.jacfwd(lambda f: ravel_pytree(loop.rhs(0.0, unravel(f))[0])[0])(flat)
@@ -386,8 +391,8 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
              max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
              disturbance: Callable | None = None, x0: Array | None = None,
-             controller: str | ARCConfig = "arc", valve: str = "reduced", plant_friction: str = "stribeck",
-             u_max: Array | None = None, control_dt: float | None = None, noise_std: Array | None = None,
+             controller: str | ARCConfig = "arc", valve: str = "reduced", cylinder: CylinderParams | None = None,
+             plant_friction: str = "stribeck", u_max: Array | None = None, control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True, save_every: int | None = None,
              save_dt: float | None = None, ts: Array | None = None, divergence_threshold: Array = 1.0,
              beta_drift: Array | None = None, t_settle: Array | None = None, u_limit: Array | None = None,
@@ -421,11 +426,19 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       disturbance: d(t, x) -> m/s^2 added to the load acceleration (x the true
         plant state); a pytree (e.g. :class:`SinusoidalDisturbance`) stays
         traceable, a plain function is static (reuse the object to avoid recompiles).
-      x0: initial plant state (4,) or, for the full valve, (6,); default rest at 0.
+      x0: initial plant state: (4,) (x_L, v, P_L, x_v), or the whole physical
+        state (nx,) (full valve: x_v' and x_v'' appended; two-chamber: P1, P2 in
+        place of P_L); default rest at 0.  From (4,), the full valve's x_v',
+        x_v'' start at 0 and the chamber pressures at the valve's null
+        (:func:`ehs_jax.chamber_pressures`).
       controller: "arc" (default), "drc", "ac", "nominal", "arc-practical",
         "pid", or an :class:`ARCConfig`.
       valve: "reduced" (first-order valve (5), the design model) or "full"
         (third-order valve (4) as unmodeled dynamics).
+      cylinder: None for the paper's load-pressure model (6); a
+        :class:`~ehs_jax.CylinderParams` for the two-chamber cylinder
+        (:func:`ehs_jax.plant_rhs_two_chamber`): chamber pressures, signed port
+        flows, entrained air.  The controller still uses the paper's model.
       plant_friction: "stribeck" (default), "tanh", or "coulomb" (Fc sgn v,
         "rk4" only; see :func:`ehs_jax.friction`).
       u_max: valve current limit [A]; None = no saturation.
@@ -459,7 +472,8 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
     st, init, dyn = _prepare(
         plant, model, g, b, ref, t_final=t_final, theta_hat0=theta_hat0, solver=solver, rtol=rtol, atol=atol,
         dt=dt, max_steps=max_steps, adjoint=adjoint, disturbance=disturbance, x0=x0, controller=controller,
-        valve=valve, plant_friction=plant_friction, u_max=u_max, control_dt=control_dt, noise_std=noise_std,
+        valve=valve, cylinder=cylinder, plant_friction=plant_friction, u_max=u_max, control_dt=control_dt,
+        noise_std=noise_std,
         noise_key=noise_key, init_trajectory=init_trajectory, save_every=save_every, save_dt=save_dt, ts=ts,
         divergence_threshold=divergence_threshold, beta_drift=beta_drift, t_settle=t_settle, u_limit=u_limit,
         check_dt=check_dt, stages=stages)
@@ -483,14 +497,14 @@ class ClosedLoopODE(NamedTuple):
 def closed_loop_ode(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
                     ref: Callable, *, theta_hat0: Array, disturbance: Callable | None = None,
                     x0: Array | None = None, controller: str | ARCConfig = "arc", valve: str = "reduced",
-                    plant_friction: str = "stribeck", u_max: Array | None = None, init_trajectory: bool = True,
+                    cylinder: CylinderParams | None = None, plant_friction: str = "stribeck", u_max: Array | None = None, init_trajectory: bool = True,
                     beta_drift: Array | None = None) -> ClosedLoopODE:
     """The same closed loop that :func:`simulate` integrates, with continuous-time control.
 
     The options are :func:`simulate`'s of the same names.
     """
     st, init, dyn = _prepare(plant, model, g, b, ref, t_final=1.0, theta_hat0=theta_hat0, solver="rk4", dt=1.0,
-                             disturbance=disturbance, x0=x0, controller=controller, valve=valve,
+                             disturbance=disturbance, x0=x0, controller=controller, valve=valve, cylinder=cylinder,
                              plant_friction=plant_friction, u_max=u_max, init_trajectory=init_trajectory,
                              beta_drift=beta_drift, check_dt=False)
     loop, s0 = _bind(st, dyn, init)

@@ -27,7 +27,8 @@ import optax
 from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
-from .cases import Cases
+from .cases import Cases, broadcast_cylinder
+from .cylinder import CylinderParams
 from .devices import case_sharding, per_device
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
@@ -77,7 +78,8 @@ def cases_from_unit(q: Array, box: SearchBox, setup: Benchmark) -> Cases:
     dist = MultisineDisturbance(theta[:, 1], box.amplitude * q[:, 3:4], (w_lo + (w_hi - w_lo) * q[:, 4:5]),
                                 2 * jnp.pi * q[:, 5:6])
     th0 = jnp.broadcast_to(theta_from_plant(model).astype(dtype), (n, 3))
-    return Cases(plant, dist, jnp.zeros((n, 4), dtype), th0, jnp.zeros(n, dtype), jax.random.split(jax.random.key(0), n))
+    return Cases(plant, dist, jnp.zeros((n, 4), dtype), th0, jnp.zeros(n, dtype), jax.random.split(jax.random.key(0), n),
+                 broadcast_cylinder(CylinderParams(), n))
 
 
 def _project(q: Array) -> Array:
