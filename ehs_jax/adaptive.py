@@ -59,15 +59,15 @@ _ESCAPE = 1e8
 
 # quadrature channels appended to the loop state: their integrals and, read at a
 # step's end, their integrands (|u| and V4 for the maxima)
-_E2, _U2, _EXCESS2, _SAT, _ABS_U, _V4 = range(6)
-_NQ = 6
+_E2, _U2, _EXCESS2, _SAT, _ABS_U, _V4, _FORCE = range(7)
+_NQ = 7
 
 
 class _Maxima(NamedTuple):
     max_e: Array         # |e| over t >= t_settle [m]
     max_u: Array         # |u| [A]
     max_ratio: Array     # V4 / Theorem 1 A bound
-    max_pressure: Array  # |P_L| / P_s
+    max_pressure: Array  # |P_L| / P_stall
 
 
 class _Peaks(NamedTuple):
@@ -253,7 +253,7 @@ def _metrics(loop, q, maxima: _Maxima, final_e, t_end, status, n_steps, n_reject
     return CaseMetrics(rms_e=_safe_sqrt(q[_E2] / late), max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u,
                        rms_u=_safe_sqrt(q[_U2] / span), sat_frac=q[_SAT] / span,
                        u_excess=_safe_sqrt(q[_EXCESS2] / span), max_V4_ratio=ratio,
-                       max_pressure=maxima.max_pressure, V4_0=loop.V4_0, n_steps=jnp.asarray(n_steps, jnp.int32),
+                       max_pressure=maxima.max_pressure, force_limit_frac=q[_FORCE] / span, V4_0=loop.V4_0, n_steps=jnp.asarray(n_steps, jnp.int32),
                        n_rejected=jnp.asarray(n_rejected, jnp.int32), t_end=t_end, status=status)
 
 
@@ -261,6 +261,11 @@ def _u_channels(loop, u: Array) -> list:
     abs_u = jnp.abs(u)
     over = jnp.maximum(abs_u - loop.dyn.u_limit, 0.0)
     return [u ** 2, over ** 2, (abs_u >= loop.dyn.u_limit).astype(u.dtype), abs_u]
+
+
+def _at_force_limit(loop, x: Array) -> Array:
+    """1.0 where the plant state x is at the force limit (Status.FORCE_LIMITED), else 0.0."""
+    return (loop.force_ratio(x) >= PRESSURE_LIMIT_FRACTION).astype(x.dtype)
 
 
 def _hold_after_end(ts, ys, t_end, y_end):
@@ -283,7 +288,7 @@ def _closed_loop(st, t, y, dyn):
     late = (t >= dyn.t_settle).astype(y.dtype)
     V4 = jnp.zeros_like(rec.u) if st.law == "pid" else rec.V4
     u2, excess2, sat, abs_u = _u_channels(loop, rec.u)
-    q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4])
+    q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, _at_force_limit(loop, rec.x)])
     return jnp.concatenate([flatten_state(ds), q]), rec
 
 
@@ -365,7 +370,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     n_control, Ts = st.n_control, loop.control_dt
     nx = s0.x.shape[0]
     budget = max(num.max_steps // n_control, 1)
-    atol = num.atol * jnp.concatenate([_scales(loop, s0)[:nx], jnp.ones(1, dtype)])
+    atol = num.atol * jnp.concatenate([_scales(loop, s0)[:nx], jnp.ones(2, dtype)])
     solver, adjoint = num.solver(), num.adjoint_object()
     dt0 = min(num.dt0, Ts)
     failed_bits = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
@@ -373,9 +378,11 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     def plant_solve(t0, x0, u):
         def vf(t, y, args):
             x = y[:nx]
-            e = loop.to_physical(x)[0] - loop.ref(t)[0]
+            physical = loop.to_physical(x)
+            e = physical[0] - loop.ref(t)[0]
             late = (t >= dyn.t_settle).astype(dtype)
-            return jnp.concatenate([loop.plant_rhs(t, x, u), (late * e ** 2)[None]])
+            return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late * e ** 2,
+                                                                         _at_force_limit(loop, physical)])])
 
         def monitor(t, y, f):
             x = loop.to_physical(y[:nx])
@@ -384,7 +391,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
         return dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(solver, monitor), t0, t0 + Ts, dt0,
-                               jnp.concatenate([x0, jnp.zeros(1, dtype)]),
+                               jnp.concatenate([x0, jnp.zeros(2, dtype)]),
                                saveat=dfx.SaveAt(t1=True, solver_state=True),
                                stepsize_controller=_controller(num, loop, atol, nx), adjoint=adjoint,
                                max_steps=budget, throw=False)
@@ -402,7 +409,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
                            ed=loop.transition @ s.ed)
         V4 = jnp.zeros((), dtype) if st.law == "pid" else rec.V4
         u2, excess2, sat, abs_u = _u_channels(loop, u)
-        interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts])
+        interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts, y_end[nx + 1]])
         at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
                              loop.force_ratio(rec.x))
         live = (k < n_control) & ((c.status & failed_bits) == 0)

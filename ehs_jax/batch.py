@@ -140,7 +140,8 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
     Cases that did not reach t_final are excluded from the statistics (their
     metrics describe a run cut short) and counted: ``unstable`` (DIVERGED:
     the closed loop), ``max_steps`` and ``step_failed`` (the integrator).
-    ``pressure_limit`` counts cases whose |P_L| reached Ps.  Non-finite
+    ``force_limited`` counts cases whose |P_L| reached the stall pressure
+    (:attr:`Status.FORCE_LIMITED`, a saturated actuator, not an unstable loop).  Non-finite
     statistics are None.
     """
     status = np.asarray(metrics.status)
@@ -149,7 +150,7 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
            for name in CaseMetrics._fields if name != "status"}
     bit = lambda flag: int(np.sum((status & int(flag)) != 0))  # noqa: E731
     out.update(n=int(status.size), unstable=bit(Status.DIVERGED), max_steps=bit(Status.MAX_STEPS),
-               step_failed=bit(Status.STEP_FAILED), pressure_limit=bit(Status.PRESSURE_LIMIT))
+               step_failed=bit(Status.STEP_FAILED), force_limited=bit(Status.FORCE_LIMITED))
     return out
 
 

@@ -16,8 +16,8 @@ stay physical by construction:
 * the spool's stroke saturates the port openings at x_v_max (the spool's own
   dynamics are the reduced (5) or full (4) valve of :mod:`ehs_jax.plant`);
 * an isothermal mixture of oil and entrained air: the effective bulk modulus
-  falls to ~P near vacuum, so a chamber's pressure approaches 0 but never
-  crosses it (:func:`bulk_modulus`).
+  falls to ~P near vacuum, so a chamber's pressure approaches 0 but does not
+  cross it (:func:`bulk_modulus`; a pure liquid, air_fraction = 0, takes tension).
 
 Pressures here are **absolute** [Pa]; P_s (:attr:`PlantParams.Ps`) is read as
 the absolute supply pressure.  The load pressure is the net hydraulic force
@@ -49,12 +49,6 @@ __all__ = ["CylinderParams", "plant_rhs_two_chamber", "bulk_modulus", "orifice_f
            "specific_volume"]
 
 Array = Any
-
-_PRESSURE_FLOOR = 100.0
-"""Absolute pressure [Pa] below which the bulk modulus is held at its value there: the
-mixture's modulus -> 0 at vacuum, and a trial step that overshoots below 0 must not
-turn it negative (which would push the pressure further down)."""
-
 
 @_pytree
 class CylinderParams:
@@ -145,14 +139,18 @@ def bulk_modulus(P: Array, p: PlantParams, cyl: CylinderParams) -> Array:
     """Effective bulk modulus [Pa] of the oil-air mixture at absolute pressure P [Pa].
 
     beta = -v / (dv/dP) of :func:`specific_volume`:
-    beta_e P (P + c E) / (P^2 + c E beta_e), c = a p_atm / (1 - a),
-    E = exp((P - p_atm)/beta_e).  It is beta_e with no air, and tends to P at
-    vacuum, so dP/dt ~ P: pressure decays towards 0 and never crosses it.
+    beta_e (P^2 + c E P) / (P^2 + c E beta_e), c = a p_atm / (1 - a),
+    E = exp((P - p_atm)/beta_e).  It is beta_e with no air (at any P: a pure
+    liquid takes tension), and with air it falls to ~P near vacuum and to 0
+    at P <= 0, so dP/dt ~ P: a chamber's pressure decays towards 0 and does
+    not cross it.
     """
-    P = jnp.maximum(P, _PRESSURE_FLOOR)
     a = cyl.air_fraction
     cE = a * cyl.p_atm / (1.0 - a) * jnp.exp((P - cyl.p_atm) / p.beta_e)
-    return p.beta_e * P * (P + cE) / (P * P + cE * p.beta_e)
+    P = jnp.where(cE > 0, jnp.maximum(P, 0.0), P)
+    num, den = P * P + cE * P, P * P + cE * p.beta_e
+    positive = den > 0
+    return p.beta_e * jnp.where(positive, num / jnp.where(positive, den, 1.0), 1.0)
 
 
 def orifice_flow(opening: Array, dp: Array, k: Array, dp_laminar: Array) -> Array:
@@ -214,9 +212,21 @@ def _chambers(x: Array, p: PlantParams, cyl: CylinderParams, d: Array,
     Q1, Q2 = port_flows(P1, P2, x_v, p, cyl)
     leak = cyl.C_in * (P1 - P2)
     ambient = cyl.p_atm  # external leakage flows to ambient
-    dP1 = bulk_modulus(P1, p, cyl) / V1 * (Q1 - p.A * vel - leak - cyl.C_ext * (P1 - ambient))
-    dP2 = bulk_modulus(P2, p, cyl) / V2 * (Q2 + cyl.alpha * p.A * vel + leak - cyl.C_ext * (P2 - ambient))
-    return vel, dv, dP1, dP2
+    net1 = Q1 - p.A * vel - leak - cyl.C_ext * (P1 - ambient)
+    net2 = Q2 + cyl.alpha * p.A * vel + leak - cyl.C_ext * (P2 - ambient)
+    return vel, dv, _compress(P1, net1, p, cyl) / V1, _compress(P2, net2, p, cyl) / V2
+
+
+def _compress(P: Array, net_flow: Array, p: PlantParams, cyl: CylinderParams) -> Array:
+    """beta(P) net_flow [Pa m^3/s]: a chamber's pressure rise times its volume.
+
+    With air, P > 0 along exact solutions; a trial step of a solver can still
+    overshoot below 0, where beta(P) = 0 would freeze the pressure there.  So
+    below 0 an inflow sees beta(|P|) and brings P back, while an outflow sees 0.
+    For P > 0 this is beta(P) net_flow itself.
+    """
+    back = (P < 0) & (net_flow > 0)
+    return bulk_modulus(jnp.where(back, -P, P), p, cyl) * net_flow
 
 
 def plant_rhs_two_chamber(x: Array, u: Array, p: PlantParams, cyl: CylinderParams, d: Array = 0.0, *,

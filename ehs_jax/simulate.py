@@ -61,6 +61,7 @@ class _Acc(NamedTuple):
     n_all: Array
     max_ratio: Array
     max_pressure: Array
+    n_force: Array
     last_e: Array
 
 
@@ -69,12 +70,13 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
     late = t >= dyn.t_settle
     abs_e, abs_u = jnp.abs(rec.e), jnp.abs(rec.u)
     ratio = loop.bound_ratio(t, rec.V4)
+    force = loop.force_ratio(rec.x)
     return _Acc(acc.sum_e2 + jnp.where(late, rec.e ** 2, 0.0), acc.n_late + late.astype(abs_e.dtype),
                 jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
                 acc.sum_u2 + rec.u ** 2, acc.n_sat + (abs_u >= dyn.u_limit).astype(abs_e.dtype),
                 acc.sum_excess2 + jnp.maximum(abs_u - dyn.u_limit, 0.0) ** 2, acc.n_all + 1.0,
-                jnp.maximum(acc.max_ratio, ratio), jnp.maximum(acc.max_pressure, loop.force_ratio(rec.x)),
-                abs_e)
+                jnp.maximum(acc.max_ratio, ratio), jnp.maximum(acc.max_pressure, force),
+                acc.n_force + (force >= PRESSURE_LIMIT_FRACTION).astype(abs_e.dtype), abs_e)
 
 
 def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array, V4_0: Array) -> CaseMetrics:
@@ -82,7 +84,8 @@ def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array, V
     return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
                        final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
                        sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
-                       max_V4_ratio=ratio, max_pressure=acc.max_pressure, V4_0=V4_0, n_steps=n_steps,
+                       max_V4_ratio=ratio, max_pressure=acc.max_pressure,
+                       force_limit_frac=acc.n_force / acc.n_all, V4_0=V4_0, n_steps=n_steps,
                        n_rejected=jnp.zeros_like(n_steps), t_end=t_end, status=status)
 
 

@@ -19,10 +19,15 @@ class Status(enum.IntFlag):
     engine, a state became non-finite): the closed loop left the reference.
     The run stops there and its metrics describe it up to then."""
     PRESSURE_LIMIT = 2
-    """|P_L| came within a millionth of P_s of P_s at some accepted step: the
-    valve flow model (3) ends there, and the law's flow gain g3, whose pressure
-    drop is floored at 1e-6 P_s, departs from the plant's (so the model (7)
-    behind Theorem 1 no longer holds)."""
+    """|P_L| came within a millionth of the stall pressure P_stall at some
+    accepted step (P_s; the two-chamber cylinder: P_s - P_r).  For the paper's
+    plant the valve flow model (3) ends there; for the two-chamber cylinder,
+    whose pressures stay physical, it is a physical event: the actuator
+    reached its force limit.  Either way the law's flow gain g3, whose
+    pressure drop is floored at 1e-6 P_s, departs from the plant's (so the
+    model (7) behind Theorem 1 no longer holds).  Also named FORCE_LIMITED;
+    ``CaseMetrics.force_limit_frac`` is the time spent there."""
+    FORCE_LIMITED = 2
     MAX_STEPS = 4
     """The adaptive solver used up its step budget (``max_steps``) before
     t_final: the run is cut short by the integrator, not by the closed loop.
@@ -71,10 +76,15 @@ class CaseMetrics(NamedTuple):
     max_V4_ratio: max over the run of V4 / (Theorem 1 A bound (48), from V4_0);
       <= 1 when the theorem's bound holds (0 where the bound is 0, i.e. at
       t = 0 with V4(0) = 0; NaN for PID).
-    max_pressure: max over the run of |P_L| / P_s of the true plant: the
-      actuator's force headroom.  Near 1 the valve's flow gain sqrt(P_s - |P_L|)
-      vanishes, the law's inversion of it asks for ever more current and the
-      loop stiffens.
+    max_pressure: max over the run of |P_L| / P_stall of the true plant, the
+      fraction of the actuator's stall force used: P_stall = P_s for the
+      paper's plant, P_s - P_r for the two-chamber cylinder (where the valve
+      passes no flow into the loaded chamber).  Near 1 the valve's flow gain
+      sqrt(P_s - |P_L|) vanishes, the law's inversion of it asks for ever more
+      current and the loop stiffens.
+    force_limit_frac: fraction of the run (adaptive: of the time; RK4: of the
+      steps) with |P_L| >= (1 - 1e-6) P_stall: the time spent at the force
+      limit (:attr:`Status.FORCE_LIMITED`).
     V4_0: V4 at t = 0 of the true initial state, where the bound (48) starts:
       exactly 0 with trajectory initialization (53) (Lemma 4; (48) is then
       (54)); NaN for PID.
@@ -94,6 +104,7 @@ class CaseMetrics(NamedTuple):
     u_excess: Array
     max_V4_ratio: Array
     max_pressure: Array
+    force_limit_frac: Array
     V4_0: Array
     n_steps: Array
     n_rejected: Array

@@ -4,8 +4,12 @@
 
 Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
   matched    reduced valve, continuous control, bounded d~: the paper's assumptions;
-  realistic  full-order valve, Coulomb friction, |u| <= 30 mA, 2 kHz ZOH control,
-             1 um RMS position noise and 0.1 % of Ps RMS pressure noise.
+  realistic  the two-chamber cylinder (chamber pressures, signed port flows,
+             entrained air; each case draws its cylinder), full-order valve,
+             Stribeck friction, |u| <= 30 mA, 2 kHz ZOH control, 1 um RMS
+             position noise and 0.1 % of Ps RMS pressure noise.
+A case whose |P_L| reaches the stall pressure is counted "force-limited"
+(a saturated actuator), apart from the unstable ones.
 The same N cases (``ej.sample_cases``: theta over Omega_theta, mixed constant /
 sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
 each controller and scenario it also runs the worst-case search (projected
@@ -19,6 +23,7 @@ only if it diverges there too.  Writes OUT/robustness.json and OUT/*.png.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import time
 from pathlib import Path
@@ -41,11 +46,16 @@ from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
 LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "pid": "PID"}
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
-SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio")
+SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "max_pressure", "force_limit_frac")
 
 
 REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=2_000_000)
 """The tight reference that decides whether a failed case is unstable."""
+
+
+def _fields(params) -> dict:
+    """{field: value} of a parameter dataclass (JSON)."""
+    return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
 
 
 def _save_dt(t_final: float, scenario: ej.Scenario, points: int = 200) -> float:
@@ -85,7 +95,7 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle,
     """Theorem 1 A over a study: V4 <= bound (54) on every case where its assumptions hold.
 
     The matched scenario samples theta in Omega_theta, |d~| <= delta_d (friction gap included) and
-    a constant theta; a case is outside the theorem when it is flagged PRESSURE_LIMIT (the model (7)
+    a constant theta; a case is outside the theorem when it is flagged FORCE_LIMITED (the model (7)
     ends there) or failed.  Every clean case with max V4/bound > 1 is re-run under the tight
     reference: a violation counts only if it survives there (fixed-step RK4 near |P_L| = P_s can
     overshoot the bound without any flag).
@@ -95,7 +105,7 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle,
     clean = status == 0
     over = np.flatnonzero(clean & (ratio > 1.0))
     out = {"n_clean": int(clean.sum()), "worst_clean_ratio": float(ratio[clean].max()) if clean.any() else None,
-           "excluded": {"pressure_limit": int(np.sum((status & int(ej.Status.PRESSURE_LIMIT)) != 0)),
+           "excluded": {"force_limited": int(np.sum((status & int(ej.Status.FORCE_LIMITED)) != 0)),
                         "failed": int(np.sum(np.asarray(res.metrics.failed)))},
            "n_over": int(over.size), "over_cases": over.tolist(), "reference": REFERENCE, "still_violated": 0}
     if over.size:
@@ -112,13 +122,13 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle,
 def _table(name: str, rows: dict) -> None:
     print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
-          f"{'failed':>9} {'at ref':>8} {'worst rms':>10} {'x random':>9}   [um, mA]")
+          f"{'failed':>9} {'at ref':>8} {'force-lim':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
         rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
               f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable_recheck']['n']:9d} {r['unstable_recheck']['still_unstable']:8d} "
-              f"{fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
+              f"{r['force_limited']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
 def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
@@ -175,13 +185,16 @@ def main(argv=None) -> dict:
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
         "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
         "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
+        "cylinder": {"nominal": _fields(ej.CylinderParams()),
+                     "spreads": ej.CylinderSpreads()._asdict()},
         "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
                               "optimizer": "optax.adam(0.05)",
                               "groups": _search_groups(args.controllers), "same_starts_for_all": True,
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
         "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
-        "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1"},
+        "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1",
+                  "max_pressure": "1 (|P_L| / stall pressure)", "force_limit_frac": "1 (of the time)"},
         "percentiles": "over stable cases; unstable counted separately",
         "unstable_recheck": "each controller's failed cases (DIVERGED or MAX_STEPS) re-run under the reference: "
                             "still_unstable of n diverge there too; the others are integrator artefacts",
@@ -196,7 +209,7 @@ def main(argv=None) -> dict:
                                progress=True)
             summary = res.summary()
             rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
-                       "pressure_limit": summary["pressure_limit"], "worst_case": None, "wall_s": res.wall_s,
+                       "force_limited": summary["force_limited"], "worst_case": None, "wall_s": res.wall_s,
                        "unstable_recheck": _recheck_unstable(cases, res, c, setup, scenario, args.t_final, t_settle)}
             if s_name == "matched" and c in ("arc", "drc"):
                 check = _theorem1a_check(cases, res, c, setup, scenario, args.t_final, t_settle)

@@ -72,7 +72,7 @@ def test_loss_reductions_and_terms(gains):
     rms = jnp.array([1.0, 5.0, 2.0, 9.0, 3.0, 4.0, 8.0, 7.0, 6.0, 10.0]) * 1e-6
     m = ej.CaseMetrics(rms_e=rms, max_e=rms, final_e=rms, max_u=rms, rms_u=jnp.full(10, 0.006),
                        sat_frac=rms, u_excess=jnp.full(10, 0.003), max_V4_ratio=rms, V4_0=jnp.zeros(10),
-                       max_pressure=jnp.linspace(0.5, 0.95, 10), n_steps=jnp.full(10, 100, jnp.int32),
+                       max_pressure=jnp.linspace(0.5, 0.95, 10), force_limit_frac=jnp.zeros(10), n_steps=jnp.full(10, 100, jnp.int32),
                        n_rejected=jnp.zeros(10, jnp.int32), t_end=jnp.full(10, 2.0), status=jnp.zeros(10, jnp.int32))
     assert float(ej.TuneLoss().reduce(rms)) == pytest.approx(5.5e-6)
     assert float(ej.TuneLoss(reduction="max").reduce(rms)) == pytest.approx(10e-6)
