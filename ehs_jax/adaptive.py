@@ -17,8 +17,9 @@ Metrics are exact, not sampled:
   state only from accepted steps.  The current and V4 at a step's end come
   from the quadrature channels of the vector field there, which an FSAL
   solver has already evaluated.
-* A case is DIVERGED when |x_L - x_Ld| passes the threshold or a plant
-  state leaves any physical range (a terminating event), MAX_STEPS when
+* A case is DIVERGED when |x_L - x_Ld| passes the threshold, a plant
+  state leaves any physical range or a chamber of the two-chamber cylinder
+  empties (also CHAMBER_EMPTY) (a terminating event), MAX_STEPS when
   the solver uses up its step budget: an integrator that cannot keep up is
   never reported as an unstable loop.
 """
@@ -315,7 +316,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
         # or the plant's state escapes: an unstable fast mode (the valve) can run away
         # long before x_L leaves the reference, and would otherwise exhaust the step budget
         escaped = jnp.any(jnp.abs(y[:nx]) > _ESCAPE * scales[:nx])
-        return (jnp.abs(y[0] - loop.ref(t)[0]) > dyn.e_max) | escaped
+        return (jnp.abs(y[0] - loop.ref(t)[0]) > dyn.e_max) | escaped | loop.chamber_empty(y[:nx])
 
     atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
     y0 = jnp.concatenate([flat0, jnp.zeros(_NQ, dtype)])
@@ -333,7 +334,8 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     maxima = _best(peaks)
     x_end = loop.to_physical(y_end[:nx])
     final_e = jnp.abs(x_end[0] - loop.ref(t_end)[0])
-    metrics = _metrics(loop, y_end[n:], maxima, final_e, t_end, _status(sol, maxima),
+    status = _status(sol, maxima) | jnp.where(loop.chamber_empty(y_end[:nx]), int(Status.CHAMBER_EMPTY), 0)
+    metrics = _metrics(loop, y_end[n:], maxima, final_e, t_end, status.astype(jnp.int32),
                        sol.stats["num_accepted_steps"], sol.stats["num_rejected_steps"])
     if not keep:
         return metrics, None
@@ -413,9 +415,10 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
                              loop.force_ratio(rec.x))
         live = (k < n_control) & ((c.status & failed_bits) == 0)
-        diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > dyn.e_max)
+        emptied = loop.chamber_empty(y_end[:nx])
+        diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > dyn.e_max) | emptied
         ok = sol.result == dfx.RESULTS.successful
-        flags = (jnp.where(diverged, int(Status.DIVERGED), 0)
+        flags = (jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(emptied, int(Status.CHAMBER_EMPTY), 0)
                  | jnp.where(~diverged & (sol.result == dfx.RESULTS.max_steps_reached), int(Status.MAX_STEPS), 0)
                  | jnp.where(~diverged & ~ok & (sol.result != dfx.RESULTS.max_steps_reached),
                              int(Status.STEP_FAILED), 0))

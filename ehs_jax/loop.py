@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from . import _tree
 from .arc import _MIN_DROP_FRACTION, ARCConfig, arc_control
-from .cylinder import CylinderParams, chamber_pressures, load_pressure, plant_rhs_two_chamber
+from .cylinder import CylinderParams, chamber_pressures, chamber_volumes, load_pressure, plant_rhs_two_chamber
 from .integrators import rk4_step
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .pid import pid_control
@@ -51,6 +51,12 @@ class _Record(NamedTuple):
 
 PLANTS = ("paper", "two-chamber")
 """The true plant's cylinder models: the paper's load-pressure (6), or two chambers (:mod:`ehs_jax.cylinder`)."""
+
+
+EMPTY_FRACTION = 0.01
+"""A chamber down to this fraction of its volume at the centre counts as empty
+(Status.CHAMBER_EMPTY): the piston has run through the end of its stroke into
+the dead volume, where beta/V_i, hence the loop's stiffness, grows without bound."""
 
 
 def state_size(valve: str, plant: str) -> int:
@@ -194,6 +200,15 @@ class _Loop(NamedTuple):
     def force_ratio(self, x):
         """|P_L| / stall pressure of a plant state: the fraction of the actuator's stall force in use."""
         return jnp.abs(self.load_pressure(x)) / self.stall_pressure
+
+    def chamber_empty(self, x):
+        """Bool: a chamber of the two-chamber plant is down to EMPTY_FRACTION of its volume at the centre
+        (False for the paper's plant)."""
+        if self.st.plant != "two-chamber":
+            return jnp.zeros((), bool)
+        cyl = self.dyn.cylinder
+        V1, V2 = chamber_volumes(x[0], self.dyn.plant, cyl)
+        return (V1 <= EMPTY_FRACTION * cyl.V1_0) | (V2 <= EMPTY_FRACTION * cyl.V2_0)
 
     def measured(self, x):
         """(x_L, v, P_L, x_v) of a physical plant state: what the controller measures."""

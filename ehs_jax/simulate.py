@@ -132,11 +132,13 @@ def _run_rk4(st: _Static, init_trajectory: bool, dyn: _Dyn):
         s, status, t_end, acc = carry
         s_new, rec = loop.step(s, k)
         live = k < n_steps
-        diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max))
+        emptied = live & loop.chamber_empty(s_new.x)
+        diverged = live & (~_finite(s_new) | (jnp.abs(rec.e) > dyn.e_max) | emptied)
         advance = live & ((status & Status.DIVERGED) == 0) & ~diverged
         s_next = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s)
         hit_pressure = loop.force_ratio(s_next.x) >= PRESSURE_LIMIT_FRACTION
-        flags = jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
+        flags = (jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(hit_pressure, int(Status.PRESSURE_LIMIT), 0)
+                 | jnp.where(emptied & ((status & Status.DIVERGED) == 0), int(Status.CHAMBER_EMPTY), 0))
         t = jnp.asarray(k, dtype) * loop.control_dt
         updated = _accumulate(acc, rec, t, loop)
         acc = jax.tree_util.tree_map(lambda a, b: jnp.where(k <= n_steps, a, b), updated, acc)

@@ -35,6 +35,12 @@ class Status(enum.IntFlag):
     STEP_FAILED = 8
     """The adaptive solver stopped for another reason (an implicit solver's
     Newton iteration did not converge): also the integrator's, not the loop's."""
+    CHAMBER_EMPTY = 16
+    """A chamber of the two-chamber cylinder emptied at a step: its volume
+    fell to 1 % of its volume at the centre (``ehs_jax.loop.EMPTY_FRACTION``),
+    the piston having run through the end of its stroke into the dead volume,
+    where beta/V_i, hence the loop's stiffness, grows without bound.  The run
+    stops as a diverged one (DIVERGED is set too)."""
 
 
 _FAILED = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)

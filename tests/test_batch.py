@@ -46,7 +46,9 @@ def test_sample_cases_cover_the_uncertainty_set_and_keep_assumption_1(bounds):
 
 def test_sample_cases_options_and_determinism(model):
     a, b = ej.sample_cases(jax.random.key(3), 5), ej.sample_cases(jax.random.key(3), 5)
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a)[:-1], jax.tree_util.tree_leaves(b)[:-1]))
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a._replace(noise_key=None)),
+                                                    jax.tree_util.tree_leaves(b._replace(noise_key=None))))
+    assert np.array_equal(jax.random.key_data(a.noise_key), jax.random.key_data(b.noise_key))
     const = ej.sample_cases(jax.random.key(1), 20, disturbance="constant", theta_hat0="nominal",
                             x0_spread=(0.0, 0.0, 0.0, 0.0))
     assert np.all(np.asarray(const.disturbance.amplitude) == 0) and np.all(np.asarray(const.x0) == 0)

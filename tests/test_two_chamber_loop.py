@@ -191,3 +191,38 @@ def test_bad_two_chamber_input_is_refused_clearly():
         ej.run_batch(cases, "arc", scenario=ej.MATCHED._replace(plant="three-chamber"), t_final=0.01)
     with pytest.raises(ValueError, match="carry no cylinder"):
         ej.run_batch(cases._replace(cylinder=None), "arc", scenario=ej.REALISTIC, t_final=0.01)
+
+
+@pytest.mark.parametrize("engine", [dict(solver="tsit5"), dict(solver="rk4", dt=2e-5),
+                                    dict(solver="tsit5", control_dt=5e-4)], ids=["adaptive", "rk4", "sampled"])
+def test_a_chamber_driven_empty_stops_the_run_with_its_own_flag(engine):
+    """A reference 0.3 m out, far beyond the 0.1 m stroke, with a 1.2e-6 m^3 dead volume at the end:
+    every engine stops the run where chamber 1 is down to 1 % of its centre volume (x_L = -0.104 m),
+    flagged CHAMBER_EMPTY and DIVERGED, instead of grinding into the unbounded stiffness of V1 -> 0."""
+    cyl = ej.CylinderParams(V1_0=2.1e-5)
+    ref = ej.point_to_point(0.0, -0.3, 0.0, 0.5)
+    sol = ej.simulate(SETUP.plant, SETUP.model, SETUP.pid_gains, None, ref, t_final=0.3, theta_hat0=SETUP.theta_hat0,
+                      controller="pid", cylinder=cyl, **engine)
+    status = int(sol.status)
+    assert status & ej.Status.CHAMBER_EMPTY and status & ej.Status.DIVERGED
+    assert not status & ej.Status.MAX_STEPS
+    V1 = float(ej.chamber_volumes(sol.x[-1, 0], SETUP.plant, cyl)[0])
+    # continuous engines keep the step that crossed 1 %; a sampled run keeps the state of the last
+    # instant before the interval that crossed it (its last advanced state)
+    assert 0 < V1 <= (0.05 if "control_dt" in engine else 0.0105) * cyl.V1_0
+    assert float(sol.metrics.t_end) < 0.3
+
+
+def test_worst_case_search_simulates_the_two_chamber_plant():
+    """The search's reported rms_e at its worst point is run_batch's on the two-chamber plant at that point
+    (the nominal cylinder), not the paper plant's."""
+    b = SETUP.bounds
+    box = ej.SearchBox(jnp.asarray(b.theta_min), jnp.asarray(b.theta_max), 1.0)
+    scenario = ej.MATCHED._replace(name="two-chamber", plant="two-chamber")
+    common = dict(t_final=0.04, t_settle=0.02, solver="rk4", dt=SETUP.dt)
+    wc = ej.worst_case_search(jax.random.key(2), "arc", scenario=scenario, n_starts=2, n_iters=1, box=box, **common)
+    cases = ej.cases_from_unit(jnp.asarray(wc.q)[None], box, SETUP)
+    two = ej.run_batch(cases, "arc", scenario=scenario, **common)
+    paper = ej.run_batch(cases, "arc", **common)
+    np.testing.assert_allclose(wc.rms_e, two.metrics.rms_e[0], rtol=1e-10)
+    assert abs(float(paper.metrics.rms_e[0]) / wc.rms_e - 1) > 1e-4
