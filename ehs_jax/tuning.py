@@ -157,7 +157,7 @@ def _hashable(scale):
 
 def _check_pressure_limit(owner: str, limit) -> None:
     if limit is not None and not 0 < limit < 1:
-        raise ValueError(f"{owner}.pressure_limit must be in (0, 1) (a fraction of P_s), got {limit!r}")
+        raise ValueError(f"{owner}.pressure_limit must be in (0, 1) (a fraction of the stall pressure), got {limit!r}")
 
 
 def _pressure_excess(m: CaseMetrics, limit: float) -> Array:
@@ -180,7 +180,7 @@ class TuneLoss(NamedTuple):
         worst case's peak current, which the RMS-type saturation term lets
         through (it is brief);
       pressure * mean(max(max_pressure - pressure_limit, 0) / (1 - pressure_limit)),
-        max_pressure the run's max |P_L| / P_s: keeps the actuator's force
+        max_pressure the run's max |P_L| / stall pressure (P_s for the paper's plant): keeps the actuator's force
         headroom (near P_s the loop stiffens and diverges at the benchmark's dt).
     A failed case (DIVERGED, or stopped by the integrator: MAX_STEPS,
     STEP_FAILED) enters R with rms_e = ``diverged_rms`` [m], a constant (no
@@ -345,7 +345,7 @@ def load_gains(path):
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
-    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / P_s) over the cases
+    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / stall pressure, CaseMetrics) over the cases
     that reached t_final (None if none); n_unstable (DIVERGED), n_max_steps (stopped by the integrator's
     step budget), n_failed (every case that did not reach t_final), n."""
     s = summarize(metrics)

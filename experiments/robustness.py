@@ -162,6 +162,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--chunk", type=int, default=1024, help="cases per compiled call")
     ap.add_argument("--search-starts", type=int, default=None, help="default: 8, or 4 below 1024 cases")
     ap.add_argument("--search-iters", type=int, default=None, help="default: 5, or 2 below 1024 cases")
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS),
+                    help="the scenarios to run (default both)")
     ap.add_argument("--search-scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS),
                     help="scenarios that get a worst-case search (worst_case is null in the others)")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
@@ -184,7 +186,7 @@ def main(argv=None) -> dict:
                         "multisine in 2-20 rad/s with sum|a| < delta_d - max(F_brk, Fc) theta1max, x0 uniform +-(2 mm, "
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
         "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
-        "scenarios": {k: s._asdict() for k, s in SCENARIOS.items()},
+        "scenarios": {k: SCENARIOS[k]._asdict() for k in args.scenarios},
         "cylinder": {"nominal": _fields(ej.CylinderParams()),
                      "spreads": ej.CylinderSpreads()._asdict()},
         "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
@@ -200,7 +202,8 @@ def main(argv=None) -> dict:
                             "still_unstable of n diverge there too; the others are integrator artefacts",
     }, "scenarios": {}}
     figures, violated = [], []
-    for s_name, scenario in SCENARIOS.items():
+    for s_name in args.scenarios:
+        scenario = SCENARIOS[s_name]
         save_dt = _save_dt(args.t_final, scenario)
         results, rows = {}, {}
         for c in args.controllers:
@@ -240,7 +243,7 @@ def main(argv=None) -> dict:
         del results
         # after every scenario, so that a long run interrupted later keeps what it finished
         report["wall_s"] = time.perf_counter() - t_start
-        report["complete"] = s_name == list(SCENARIOS)[-1]
+        report["complete"] = s_name == args.scenarios[-1]
         write_json_atomic(args.out / "robustness.json", report)
     print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
     broken = [(c, n) for c, n in violated if n]
