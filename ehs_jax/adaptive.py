@@ -254,8 +254,8 @@ def _metrics(loop, q, maxima: _Maxima, final_e, t_end, status, n_steps, n_reject
     return CaseMetrics(rms_e=_safe_sqrt(q[_E2] / late), max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u,
                        rms_u=_safe_sqrt(q[_U2] / span), sat_frac=q[_SAT] / span,
                        u_excess=_safe_sqrt(q[_EXCESS2] / span), max_V4_ratio=ratio,
-                       max_pressure=maxima.max_pressure, force_limit_frac=q[_FORCE] / span, V4_0=loop.V4_0, n_steps=jnp.asarray(n_steps, jnp.int32),
-                       n_rejected=jnp.asarray(n_rejected, jnp.int32), t_end=t_end, status=status)
+                       max_pressure=maxima.max_pressure, force_limit_frac=q[_FORCE] / span, V4_0=loop.V4_0,
+                       n_steps=jnp.asarray(n_steps, jnp.int32), n_rejected=jnp.asarray(n_rejected, jnp.int32), t_end=t_end, status=status)
 
 
 def _u_channels(loop, u: Array) -> list:

@@ -53,10 +53,10 @@ class Spreads(NamedTuple):
 class CylinderSpreads(NamedTuple):
     """Relative half-widths of the two-chamber cylinder's uniform spreads (:class:`~ehs_jax.CylinderParams`).
 
-    split: the chambers' volumes at the centre, V1_0 = (1 + s) V and
-      V2_0 = (1 - s) V with s uniform in [-split, split] and V the nominal
-      (V1_0 + V2_0)/2: the total, hence the paper's theta3 = 4 beta_e / Vt,
-      stays the drawn one; the asymmetry is unmodeled.
+    split: the chambers' volumes at the centre, V1_0 + s V and V2_0 - s V
+      about the nominal ones, with s uniform in [-split, split] and V the
+      nominal (V1_0 + V2_0)/2: the total, hence the paper's
+      theta3 = 4 beta_e / Vt, stays the drawn one; the asymmetry is unmodeled.
     C_in, C_ext, air_fraction: e.g. 0.5 draws each in [0.5, 1.5] x nominal.
     alpha: the area ratio, alpha (1 + [-alpha, alpha]) (default 0: the paper's double rod).
 
@@ -134,16 +134,12 @@ def broadcast_cylinder(cyl: CylinderParams, n: int) -> CylinderParams:
 
 def _sample_cylinder(key, n, cyl: CylinderParams, sp: CylinderSpreads) -> CylinderParams:
     k_split, k_in, k_ext, k_air, k_alpha = jax.random.split(key, 5)
-    mean = 0.5 * (jnp.asarray(cyl.V1_0) + jnp.asarray(cyl.V2_0))
-    s = _uniform(k_split, n, -sp.split, sp.split)
-    drawn = dict(V1_0=mean * (1.0 + s), V2_0=mean * (1.0 - s), C_in=_spread(k_in, n, cyl.C_in, sp.C_in),
+    shift = 0.5 * (jnp.asarray(cyl.V1_0) + jnp.asarray(cyl.V2_0)) * _uniform(k_split, n, -sp.split, sp.split)
+    drawn = dict(V1_0=cyl.V1_0 + shift, V2_0=cyl.V2_0 - shift, C_in=_spread(k_in, n, cyl.C_in, sp.C_in),
                  C_ext=_spread(k_ext, n, cyl.C_ext, sp.C_ext),
                  air_fraction=_spread(k_air, n, cyl.air_fraction, sp.air_fraction),
                  alpha=_spread(k_alpha, n, cyl.alpha, sp.alpha))
-    base = broadcast_cylinder(cyl, n)
-    if sp.split == 0:  # keep the nominal V1_0 and V2_0 (possibly unequal)
-        drawn.update(V1_0=base.V1_0, V2_0=base.V2_0)
-    return dataclasses.replace(base, **drawn)
+    return dataclasses.replace(broadcast_cylinder(cyl, n), **drawn)
 
 
 def _uniform(key, n, lo, hi):
