@@ -1,6 +1,7 @@
 """Batched robustness study: five controllers x two scenarios over N uncertainty cases.
 
-    python experiments/robustness.py [--cases 4096] [--t-final 2] [--out results/robustness]
+    python experiments/robustness.py [--cases 4096] [--t-final 2] [--scenarios matched realistic]
+                                     [--out results/robustness]
 
 Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
   matched    reduced valve, continuous control, bounded d~: the paper's assumptions;
