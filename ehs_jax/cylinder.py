@@ -42,7 +42,7 @@ import numpy as np
 
 from . import _validation as v
 from .params import PlantParams, _pytree
-from .plant import FrictionModel, friction
+from .plant import FrictionModel, load_acceleration, valve_rhs
 
 __all__ = ["CylinderParams", "plant_rhs_two_chamber", "bulk_modulus", "orifice_flow", "port_flows",
            "chamber_volumes", "load_pressure", "chamber_pressures", "natural_frequency", "check_cylinder",
@@ -206,8 +206,7 @@ def natural_frequency(x: Array, p: PlantParams, cyl: CylinderParams) -> Array:
 def _chambers(x: Array, p: PlantParams, cyl: CylinderParams, d: Array,
               friction_model: FrictionModel) -> tuple[Array, Array, Array, Array]:
     x_L, vel, P1, P2, x_v = x[0], x[1], x[2], x[3], x[4]
-    force = p.A * load_pressure(P1, P2, cyl)
-    dv = (force - p.b * vel - friction(vel, p, friction_model)) / p.m + d
+    dv = load_acceleration(p.A * load_pressure(P1, P2, cyl), vel, p, d, friction_model)
     V1, V2 = chamber_volumes(x_L, p, cyl)
     Q1, Q2 = port_flows(P1, P2, x_v, p, cyl)
     leak = cyl.C_in * (P1 - P2)
@@ -250,9 +249,4 @@ def plant_rhs_two_chamber(x: Array, u: Array, p: PlantParams, cyl: CylinderParam
     if n not in (5, 7):
         raise ValueError(f"the two-chamber state is (x_L, v, P1, P2, x_v[, x_v', x_v'']): shape (5,) or (7,), "
                          f"got {x.shape}")
-    dx_L, dv, dP1, dP2 = _chambers(x, p, cyl, d, friction_model)
-    if n == 5:
-        return jnp.stack([dx_L, dv, dP1, dP2, (-x[4] + p.K * u) / p.tau])
-    x_v, x_v1, x_v2 = x[4], x[5], x[6]
-    x_v3 = p.valve_b0 * u - p.valve_a2 * x_v2 - p.valve_a1 * x_v1 - p.valve_a0 * x_v
-    return jnp.stack([dx_L, dv, dP1, dP2, x_v1, x_v2, x_v3])
+    return jnp.concatenate([jnp.stack(_chambers(x, p, cyl, d, friction_model)), valve_rhs(x[4:], u, p)])

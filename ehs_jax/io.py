@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path"]
+import numpy as np
+
+__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path", "params_to_dict"]
 
 
 def _plain_file_mode() -> int:
@@ -44,3 +47,12 @@ def save_figure_atomic(fig, path: Path, **kwargs) -> None:
     """fig.savefig(path, **kwargs), atomically."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, **kwargs)
+
+
+def params_to_dict(params) -> dict:
+    """{field: float, or a list for an array field} of a parameter dataclass (JSON-ready)."""
+    out = {}
+    for f in dataclasses.fields(params):
+        value = np.asarray(getattr(params, f.name), dtype=float)
+        out[f.name] = value.tolist() if value.ndim else float(value)
+    return out

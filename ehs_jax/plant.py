@@ -84,9 +84,23 @@ def load_flow(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> 
 def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> tuple[Array, Array, Array]:
     v, P_L, x_v = x[1], x[2], x[3]
     dx_L = v
-    dv = (p.A * P_L - p.b * v - friction(v, p, friction_model)) / p.m + d
+    dv = load_acceleration(p.A * P_L, v, p, d, friction_model)
     dP_L = p.theta3 * (-p.A * v - p.Ctm * P_L + load_flow(P_L, x_v, p))
     return dx_L, dv, dP_L
+
+
+def load_acceleration(force: Array, v: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> Array:
+    """dv/dt [m/s^2] of the load under the hydraulic force [N], viscous damping, friction and d."""
+    return (force - p.b * v - friction(v, p, friction_model)) / p.m + d
+
+
+def valve_rhs(xv: Array, u: Array, p: PlantParams) -> Array:
+    """d/dt of the spool state: (1,) x_v of the reduced valve (5), or (3,) (x_v, x_v', x_v'') of the full (4)."""
+    if xv.shape[0] == 1:
+        return ((-xv[0] + p.K * u) / p.tau)[None]
+    x_v, x_v1, x_v2 = xv[0], xv[1], xv[2]
+    x_v3 = p.valve_b0 * u - p.valve_a2 * x_v2 - p.valve_a1 * x_v1 - p.valve_a0 * x_v
+    return jnp.stack([x_v1, x_v2, x_v3])
 
 
 def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
@@ -103,8 +117,7 @@ def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
       (4,) dx/dt.
     """
     dx_L, dv, dP_L = _mechanics(x, p, d, friction_model)
-    dx_v = (-x[3] + p.K * u) / p.tau
-    return jnp.stack([dx_L, dv, dP_L, dx_v])
+    return jnp.concatenate([jnp.stack([dx_L, dv, dP_L]), valve_rhs(x[3:], u, p)])
 
 
 def plant_rhs_full(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
@@ -118,6 +131,4 @@ def plant_rhs_full(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
       (6,) dx/dt.
     """
     dx_L, dv, dP_L = _mechanics(x, p, d, friction_model)
-    x_v, x_v1, x_v2 = x[3], x[4], x[5]
-    x_v3 = p.valve_b0 * u - p.valve_a2 * x_v2 - p.valve_a1 * x_v1 - p.valve_a0 * x_v
-    return jnp.stack([dx_L, dv, dP_L, x_v1, x_v2, x_v3])
+    return jnp.concatenate([jnp.stack([dx_L, dv, dP_L]), valve_rhs(x[3:], u, p)])

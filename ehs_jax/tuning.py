@@ -39,7 +39,7 @@ from .batch import Scenario, _batch_on, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count, sample_cases
 from .devices import case_sharding, per_device
-from .io import atomic_path, write_json_atomic
+from .io import atomic_path, params_to_dict, write_json_atomic
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from .loop import _with_fields
@@ -312,11 +312,7 @@ class PeakScreen(NamedTuple):
 
 def gains_to_dict(gains) -> dict:
     """{field: float (gamma: list of 3)} of :class:`ARCGains` or :class:`PIDGains`."""
-    out = {}
-    for f in dataclasses.fields(gains):
-        value = np.asarray(getattr(gains, f.name), dtype=float)
-        out[f.name] = value.tolist() if value.ndim else float(value)
-    return out
+    return params_to_dict(gains)
 
 
 def gains_from_dict(data: dict):

@@ -24,7 +24,6 @@ only if it diverges there too.  Writes OUT/robustness.json and OUT/*.png.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import platform
 import time
 from pathlib import Path
@@ -42,7 +41,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
 
 CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
 LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "pid": "PID"}
@@ -52,11 +51,6 @@ SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "ma
 
 REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=2_000_000)
 """The tight reference that decides whether a failed case is unstable."""
-
-
-def _fields(params) -> dict:
-    """{field: value} of a parameter dataclass (JSON)."""
-    return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
 
 
 def _save_dt(t_final: float, scenario: ej.Scenario, points: int = 200) -> float:
@@ -188,7 +182,7 @@ def main(argv=None) -> dict:
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
         "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
         "scenarios": {k: SCENARIOS[k]._asdict() for k in args.scenarios},
-        "cylinder": {"nominal": _fields(ej.CylinderParams()),
+        "cylinder": {"nominal": params_to_dict(ej.CylinderParams()),
                      "spreads": ej.CylinderSpreads()._asdict()},
         "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
                               "optimizer": "optax.adam(0.05)",

@@ -41,7 +41,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -156,8 +156,7 @@ def main(argv=None) -> dict:
     force = _force_limit(setup, args.cases, jax.random.key(args.seed))
     report = {"commit": _commit(), "machine": platform.machine(), "devices": N_DEVICES, "jax": jax.__version__,
               "natural_frequency": freq, "closed_loop_departure": loop, "force_limit": force,
-              "cylinder_defaults": {f.name: float(getattr(ej.CylinderParams(), f.name))
-                                    for f in dataclasses.fields(ej.CylinderParams)},
+              "cylinder_defaults": params_to_dict(ej.CylinderParams()),
               "wall_s": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     _figure(freq, loop, args.out / "two_chamber.png")
