@@ -36,7 +36,7 @@ from .grouping import Pilot
 from .cylinder import CylinderParams, check_cylinder
 from .loop import PLANTS, _Dyn, _Record, _Static, physical_x0
 from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
-from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep
+from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep, fixed_step_dt
 
 __all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS"]
 
@@ -206,8 +206,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     if gains is None:
         gains = setup.pid_gains if pid else setup.gains
     t_final = setup.t_final if t_final is None else t_final
-    if dt is None and isinstance(solver, str) and solver.lower() == "rk4":
-        dt = setup.dt
+    dt = fixed_step_dt(solver, dt, setup.dt)
     c0 = cases.case(0)
     opts = scenario.options()
     if opts["cylinder"] is not None:
@@ -297,8 +296,9 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
         ~1.5x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
       group: a :class:`~ehs_jax.Pilot` that orders the cases by difficulty
-        before chunking (adaptive continuous-control runs of more than one
-        chunk; one extra compile), or None: chunks in the given order.
+        and then chunks them in its smaller ``chunk_size`` (adaptive
+        continuous-control runs of more cases than devices; one extra
+        compile), or None: chunks of ``chunk_size`` in the given order.
     Returns:
       :class:`BatchResult`.  Failed cases are flagged in metrics.status, never dropped.
     Raises:
@@ -325,10 +325,13 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
 
     start = time.perf_counter()
     order = None
-    if group is not None and st.solver.adaptive and st.n_sub == 0 and len(index) > 1:
+    grouped = None
+    if group is not None and st.solver.adaptive and st.n_sub == 0:
+        grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))[1]
+    if grouped is not None and len(grouped) > 1:
         pilot, _ = _run_chunks(group.static(st), init, dyn, cases, index, shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
-        index = [order[i] for i in index]
+        index = [order[i] for i in grouped]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
     metrics, record = _run_chunks(st, init, dyn, cases, index, shard, bar)
     bar.close()

@@ -11,7 +11,7 @@ from .disturbances import SinusoidalDisturbance
 from .params import ARCGains, Bounds, PIDGains, PlantParams, replace, theta_from_plant
 from .references import Sinusoid, sinusoid
 from .simulate import Solution, simulate
-from .solvers import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SOLVER
+from .solvers import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SOLVER, fixed_step_dt
 
 __all__ = ["Benchmark", "default_benchmark", "benchmark_metrics", "compare_controllers", "BENCHMARK_CONTROLLERS"]
 
@@ -50,11 +50,9 @@ def default_benchmark() -> Benchmark:
         theta_hat0=theta_from_plant(model))
 
 
-def benchmark_metrics(sol: Solution, t_settle: float | None = None) -> dict[str, Any]:
+def benchmark_metrics(sol: Solution) -> dict[str, Any]:
     """rms_e and max_e [m] after the run's t_settle, max_u [A] and status: the run's exact metrics
     (``sol.metrics``); max_e1 [m], max |x_L - x1d| over the run, from the saved points.
-
-    (``t_settle`` is the run's own, set in :func:`~ehs_jax.simulate`; the argument is not used.)
     """
     m = sol.metrics
     return {"rms_e": m.rms_e, "max_e": m.max_e, "max_e1": jnp.max(jnp.abs(sol.e1)), "max_u": m.max_u,
@@ -75,8 +73,7 @@ def compare_controllers(bench: Benchmark | None = None, controllers=BENCHMARK_CO
     bench = default_benchmark() if bench is None else bench
     t_final = bench.t_final if t_final is None else t_final
     t_settle = min(bench.t_settle, t_final / 2)
-    if dt is None and solver == "rk4":
-        dt = bench.dt
+    dt = fixed_step_dt(solver, dt, bench.dt)
     out = {}
     names = controllers if progress is None else progress(controllers)
     for name in names:

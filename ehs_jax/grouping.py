@@ -8,7 +8,11 @@ chunks of random cases waste most of their lane-steps.  A :class:`Pilot`
 counts each case's steps over a short initial stretch, and
 :func:`~ehs_jax.run_batch` then chunks the cases in decreasing count: each
 chunk holds cases of similar difficulty.  Results come back in the original
-order.
+order.  Grouped chunks are also smaller (``Pilot.chunk_size``): a chunk of
+similar cases loses little to lockstep, and what a small chunk loses in
+per-step overhead the shorter lockstep more than repays (measured on 1024
+matched cases x 2 s, 2 devices: 228 s in one chunk of 1024, 113 s, 109 s and
+112 s in chunks of 128, 64 and 32; docs/engine.md).
 """
 
 from __future__ import annotations
@@ -27,16 +31,22 @@ class Pilot(NamedTuple):
     fraction: the pilot's horizon as a fraction of the run's, in (0, 1].
     max_steps: the pilot's step budget per case; a case that uses it up
       counts as the hardest.
+    chunk_size: the most cases per chunk once ordered (``run_batch``'s
+      ``chunk_size`` still bounds it, and it is rounded up to a multiple of
+      the device count).
     """
 
     fraction: float = 0.05
     max_steps: int = 4000
+    chunk_size: int = 128
 
     def validate(self) -> Pilot:
         if not (isinstance(self.fraction, (int, float)) and 0 < self.fraction <= 1):
             raise ValueError(f"Pilot.fraction must lie in (0, 1], got {self.fraction!r}")
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise ValueError(f"Pilot.max_steps must be a positive int, got {self.max_steps!r}")
+        if not isinstance(self.chunk_size, int) or self.chunk_size < 1:
+            raise ValueError(f"Pilot.chunk_size must be a positive int, got {self.chunk_size!r}")
         return self
 
     def static(self, st):

@@ -129,6 +129,13 @@ def _positive(name: str, value) -> float:
     return value
 
 
+def fixed_step_dt(solver: Any, dt: float | None, default: float) -> float | None:
+    """The run's dt: ``default`` (a benchmark's fixed step) for an "rk4" run given none, else ``dt``."""
+    if dt is None and isinstance(solver, str) and solver.lower() == "rk4":
+        return default
+    return dt
+
+
 def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
                    dt: float | None = None, max_steps: int = DEFAULT_MAX_STEPS, t_final: float,
                    stages: str = "scan", adjoint: str = "reverse",

@@ -101,8 +101,9 @@ def test_a_step_budget_is_its_own_status_and_divergence_another():
 
 def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
     cases = ej.sample_cases(jax.random.key(9), 3)
-    # two chunks: the Pilot orders the cases by their step counts over its 5 % of the horizon first
-    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, chunk_size=2)
+    # the Pilot orders the cases by their step counts over its 5 % of the horizon, then runs them in
+    # its own smaller chunks (two here, under run_batch's default of 1024)
+    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, group=ej.Pilot(chunk_size=2))
     assert sorted(res.order.tolist()) == [0, 1, 2]
     b = BENCH
 
@@ -121,6 +122,8 @@ def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
     assert s["n"] == 3 and s["max_steps"] == 0 and s["unstable"] == 0
     with pytest.raises(ValueError, match="Pilot.fraction"):
         ej.run_batch(cases, "arc", t_final=T, chunk_size=2, group=ej.Pilot(fraction=0.0))
+    with pytest.raises(ValueError, match="Pilot.chunk_size"):
+        ej.run_batch(cases, "arc", t_final=T, group=ej.Pilot(chunk_size=0))
 
 
 def test_sampled_data_control_integrates_the_plant_adaptively_between_instants():
