@@ -39,9 +39,15 @@ class _NoBar:
         pass
 
 
+def _process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
 def progress_bar(total: int, desc: str = "", enabled: bool = True):
-    """An object with update(k), set_postfix_str(s) and close()."""
-    if not enabled:
+    """An object with update(k), set_postfix_str(s) and close(); shown on process 0 only (across processes)."""
+    if not enabled or _process_index() != 0:
         return _NoBar()
     try:
         from tqdm.auto import tqdm

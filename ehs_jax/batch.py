@@ -8,11 +8,11 @@ device (:func:`~ehs_jax.per_device`; several CPU devices through ``XLA_FLAGS=--x
 or every GPU).  By default only per-case :class:`~ehs_jax.CaseMetrics` come
 back; decimated trajectories are optional.
 
-Multi-host: call ``jax.distributed.initialize()`` on every host first, then
-give each host its own slice of the cases (e.g. ``cases.take(slice(i, None,
-jax.process_count()))`` with ``i = jax.process_index()``) and run_batch over
-it on ``jax.local_devices()``; gather the per-case metrics (small) with
-``jax.experimental.multihost_utils.process_allgather``.
+Across processes: after ``ej.distributed.initialize(...)`` on every process
+(or ``jax.distributed.initialize``), the same call on every process, with
+the same cases, splits each chunk over every process's devices and returns
+the metrics of all cases, in order, on every process
+(:mod:`ehs_jax.distributed`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from . import _tree
 from ._progress import progress_bar
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count
-from .devices import per_device
+from .devices import fetch, place, per_device
 from .grouping import Pilot
 from .cylinder import CylinderParams, check_cylinder
 from .loop import PLANTS, _Dyn, _Record, _Static, physical_x0
@@ -285,7 +285,8 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         the scenario's u_max, else 0.03 A).
       chunk_size: cases per compiled call (rounded up to a multiple of the
         device count); memory grows with it, not with n.
-      devices: devices to shard each chunk over (default ``jax.local_devices()``).
+      devices: devices to shard each chunk over (default ``jax.devices()``:
+        every process's, after ``jax.distributed.initialize``).
       save_dt, save_every: also return trajectories, one point every save_dt
         seconds (or every save_every control updates, "rk4" and sampled-data
         runs); default None: metrics only.
@@ -316,10 +317,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
                                   t_settle=t_settle, u_limit=u_limit, save_every=save_every, save_dt=save_dt,
                                   fields=fields, init_trajectory=init_trajectory,
                                   divergence_threshold=divergence_threshold, stages=stages)
-    devices = list(jax.local_devices() if devices is None else devices)
+    devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())
-    dyn = jax.device_put(dyn, replicate)
+    placed = place(dyn, replicate)  # the programs' copy; dyn itself stays process-local
     size, index = _chunks(n, chunk_size, len(devices))
     name = controller if isinstance(controller, str) else repr(controller)
 
@@ -329,11 +330,11 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     if group is not None and st.solver.adaptive and st.n_sub == 0:
         grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))[1]
     if grouped is not None and len(grouped) > 1:
-        pilot, _ = _run_chunks(group.static(st), init, dyn, cases, index, shard, None)
+        pilot, _ = _run_chunks(group.static(st), init, placed, cases, index, shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
         index = [order[i] for i in grouped]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
-    metrics, record = _run_chunks(st, init, dyn, cases, index, shard, bar)
+    metrics, record = _run_chunks(st, init, placed, cases, index, shard, bar)
     bar.close()
     if order is not None:
         back = np.argsort(order)  # the inverse permutation: results in the cases' own order
@@ -352,9 +353,9 @@ def _run_chunks(st, init, dyn, cases, index, shard, bar):
         # gather overlaps the devices' work
         launched = None
         if i < len(index):
-            launched = _batch_jit(st, init, shard.mesh, dyn, jax.device_put(cases.take(index[i]), shard))
+            launched = _batch_jit(st, init, shard.mesh, dyn, place(cases.take(index[i]), shard))
         if pending is not None:
-            done.append(jax.device_get(pending))
+            done.append(fetch(pending))
             if bar is not None:
                 bar.update(1)
         pending = launched

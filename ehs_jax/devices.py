@@ -1,11 +1,22 @@
-"""Local devices for sharded batches: expose the host's CPU cores as JAX devices."""
+"""Devices for sharded batches: the host's CPU cores as JAX devices, and batches placed over them.
+
+Every batch program of the library (``run_batch``, the tuning loss, the
+worst-case search) splits its case axis over a mesh of devices, by default
+``jax.devices()``: the local devices in one process, and every process's
+devices after ``jax.distributed.initialize`` (:mod:`ehs_jax.distributed`).
+Across processes the arrays inside those programs are global; everything
+else stays process-local and identical on every process.  :func:`place`
+puts a process-local batch onto a mesh, and :func:`fetch` brings a
+program's output back to every process, whole.
+"""
 
 from __future__ import annotations
 
 import os
 import re
 
-__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device"]
+__all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "place",
+           "fetch"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -64,20 +75,27 @@ def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
 
 
 def devices_dividing(n: int, devices=None) -> list:
-    """The longest prefix of ``devices`` (default ``jax.local_devices()``; or a Mesh's devices) whose length divides n.
+    """The longest prefix of ``devices`` (default ``jax.devices()``; or a Mesh's devices) whose length divides n.
 
     A case axis of length n shards evenly over these (one device at worst).
+    Raises ValueError if the prefix leaves out a process: across processes
+    every process must hold a share of every batch program.
     """
     import jax
     from jax.sharding import Mesh
 
     if isinstance(devices, Mesh):
         devices = devices.devices.ravel()
-    devices = list(jax.local_devices() if devices is None else devices)
+    devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("devices is empty")
+    processes = {d.process_index for d in devices}
     while n % len(devices):
         devices = devices[:-1]
+    if len(processes) > 1 and {d.process_index for d in devices} != processes:
+        raise ValueError(f"a batch of {n} cases does not split over the devices of all {len(processes)} processes "
+                         f"(the longest prefix of the devices that divides it has {len(devices)}); use a batch size "
+                         "divisible by the number of processes' devices")
     return devices
 
 
@@ -117,3 +135,47 @@ def per_device(fn, mesh, *, shared: int, axis: int = 0):
         return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=cases, check_vma=False)(*args)
 
     return run
+
+
+def place(tree, sharding):
+    """``tree`` (host or device arrays, the same on every process) put onto ``sharding``.
+
+    In one process this is ``jax.device_put``.  Across processes, where the
+    sharding spans devices of other processes, each process puts its own
+    devices' slices from its (identical) copy; PRNG key arrays keep their
+    key type.
+    """
+    import jax
+    import numpy as np
+
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+
+    def put(leaf):
+        if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(put(np.asarray(jax.random.key_data(leaf))),
+                                            impl=jax.random.key_impl(leaf))
+        return jax.device_put(np.asarray(leaf), sharding)
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def fetch(tree):
+    """``tree`` of a batch program's outputs as NumPy arrays, whole, on every process (``jax.device_get`` in one)."""
+    import jax
+
+    def get(leaf):
+        if not isinstance(leaf, jax.Array) or leaf.is_fully_addressable:
+            return jax.device_get(leaf)
+        if leaf.is_fully_replicated:
+            return jax.device_get(leaf.addressable_data(0))
+        from jax.experimental import multihost_utils
+
+        try:
+            return multihost_utils.process_allgather(leaf, tiled=True)
+        except Exception as e:  # gloo and the coordination service raise plain runtime errors
+            raise RuntimeError(f"process {jax.process_index()} of {jax.process_count()}: gathering a batch's "
+                               f"results across processes failed, most likely because another process died or "
+                               f"stopped early ({type(e).__name__}: {e})") from e
+
+    return jax.tree_util.tree_map(get, tree)

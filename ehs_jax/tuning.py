@@ -33,12 +33,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
+from jax.sharding import NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import Scenario, _batch_on, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count, sample_cases
-from .devices import case_sharding, per_device
+from .devices import case_sharding, fetch, per_device, place
 from .io import atomic_path, params_to_dict, write_json_atomic
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
@@ -594,14 +595,21 @@ class LossProgram(NamedTuple):
     flat0: Array
     unravel: Callable
 
-    def _placed(self, cases) -> tuple:
-        """(the mesh of the devices that divide this batch, the cases placed over them)."""
+    def _placed(self, flat, cases) -> tuple:
+        """(the mesh of the devices that divide this batch, (dyn, base, flat) replicated there, the cases split).
+
+        In one process the shared inputs go as they are (jit places them);
+        across processes every input of a program must be a global array.
+        """
         sharding = case_sharding(case_count(cases), self.mesh)
-        return sharding.mesh, jax.device_put(cases, sharding)
+        shared = (self.dyn, self.base, flat)
+        if not sharding.is_fully_addressable:
+            shared = place(shared, NamedSharding(sharding.mesh, PartitionSpec()))
+        return sharding.mesh, shared, place(cases, sharding)
 
     def _call(self, program, flat, cases):
-        mesh, cases = self._placed(cases)
-        return program(self.st, self.init, self.space, self.loss, self.mode, mesh, self.dyn, self.base, flat, cases)
+        mesh, (dyn, base, flat), cases = self._placed(flat, cases)
+        return program(self.st, self.init, self.space, self.loss, self.mode, mesh, dyn, base, flat, cases)
 
     def __call__(self, flat, cases):
         return self._call(_value_and_grad, flat, cases)
@@ -611,8 +619,8 @@ class LossProgram(NamedTuple):
 
     def metrics(self, flat, cases) -> CaseMetrics:
         """Every case's metrics at flat, for a batch of any size (split over the devices that divide it)."""
-        mesh, cases = self._placed(cases)
-        return _screen(self.st, self.init, self.space, mesh, self.dyn, self.base, flat, cases)
+        mesh, (dyn, base, flat), cases = self._placed(flat, cases)
+        return _screen(self.st, self.init, self.space, mesh, dyn, base, flat, cases)
 
 
 def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,
@@ -633,7 +641,8 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
         "reverse" (checkpointed reverse mode, memory bounded in the horizon).
       stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
       devices: the cases are split over these, one program each (default
-        the local devices that divide the batch size, :func:`~ehs_jax.devices_dividing`).
+        those of ``jax.devices()`` that divide the batch size, every process's
+        across processes: :func:`~ehs_jax.devices_dividing`).
     Raises:
       ValueError: for a bad mode, a space of the other controller kind or a bad loss.
     """
@@ -673,18 +682,18 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
 
     def evaluate(trial, step):
         k = jax.random.fold_in(key, step)
-        value, grad, (terms, n_diverged) = jax.device_get(value_and_grad(trial, sampler(k, batch_size)))
+        value, grad, (terms, n_diverged) = fetch(value_and_grad(trial, sampler(k, batch_size)))
         terms, ok = dict(terms), int(n_diverged) <= max_diverged
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
         pool = sampler(jax.random.fold_in(k, 1), screen.cases)
-        m = jax.device_get(screen_run(trial, pool))
+        m = fetch(screen_run(trial, pool))
         diverged = np.asarray(m.failed)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
         # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
-        n_start = int(np.sum(jax.device_get(screen_run(start, pool)).failed)) if np.any(diverged) else 0
+        n_start = int(np.sum(fetch(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
-        peak, peak_grad, _ = jax.device_get(screen_grad(trial, pool.take(top)))
+        peak, peak_grad, _ = fetch(screen_grad(trial, pool.take(top)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
         return value + peak, grad + peak_grad, terms, ok and int(np.sum(diverged)) <= max(allowed, n_start)
 
@@ -777,8 +786,10 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       max_diverged: a trial whose batch has more failed cases (DIVERGED, or
         stopped by the integrator: MAX_STEPS) than this is rejected (default 0; a baseline that already diverges on some plants
         at its starting gains needs a tolerance to move at all).
-      devices: the batch is sharded over these (default all local devices
-        that divide batch_size).
+      devices: the batch is sharded over these (default those of
+        ``jax.devices()`` that divide batch_size: every process's, across processes).
+        Across processes every process holds the same gains after every step,
+        and process 0 alone writes the checkpoint.
       checkpoint_path: an .npz file written atomically every
         ``checkpoint_every`` steps and at the end; with ``resume=True`` a run
         continues from it exactly (same batches, same optimizer state).
@@ -843,7 +854,9 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         last = state.log["loss"][-1]
         bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
         bar.update(1)
-        if path is not None and (state.step % checkpoint_every == 0 or state.step == n_steps):
+        # one writer across processes: every process holds the same state
+        if path is not None and jax.process_index() == 0 and (state.step % checkpoint_every == 0
+                                                              or state.step == n_steps):
             _save_checkpoint(path, state, config)
     bar.close()
     wall = time.perf_counter() - start

@@ -23,13 +23,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, broadcast_cylinder
 from .cylinder import CylinderParams
-from .devices import case_sharding, per_device
+from .devices import case_sharding, fetch, per_device, place
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
@@ -188,10 +189,17 @@ def _score(rms, status):
     return np.where(diverged(status), np.inf, np.where(_stable(status), rms, -np.inf))
 
 
-def _lanes(q: Array, devices) -> tuple:
-    """(mesh, q with its start axis (axis 1) sharded over the devices of mesh: those that divide it)."""
-    sharding = case_sharding(q.shape[1], devices, axis=1)
-    return sharding.mesh, (q if sharding.mesh.size == 1 else jax.device_put(q, sharding))
+def _lanes(n: int, shared: tuple, devices) -> tuple:
+    """(mesh, put, shared placed): n starts over the devices that divide n; put(q) places points (n_c, n, 6) there.
+
+    The points stay process-local between iterations (the optimizer's state
+    too); only the compiled programs see them split over the devices.
+    """
+    sharding = case_sharding(n, devices, axis=1)
+    if sharding.mesh.size == 1:
+        return sharding.mesh, lambda q: q, shared
+    return (sharding.mesh, lambda q: place(q, sharding),
+            place(shared, NamedSharding(sharding.mesh, PartitionSpec())))
 
 
 def _family(controllers) -> tuple[list, Any]:
@@ -234,8 +242,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
       learning_rate: Adam step in unit-box coordinates.
       box: :class:`SearchBox` (default: Omega_theta and a tone amplitude that
         keeps |d~| <= delta_d including the friction mismatch).
-      devices: the starts are sharded over these (default all local devices
-        that divide n_starts).
+      devices: the starts are sharded over these (default those of
+        ``jax.devices()`` that divide n_starts: every process's, across processes).
     Returns:
       :class:`WorstCase` for one controller; {name: :class:`WorstCase`} for a
       sequence (search_s and random_s are then the joint wall times).  A start
@@ -249,15 +257,14 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     n_c = len(names)
     setup = default_benchmark() if setup is None else setup
     box = _default_box(setup) if box is None else box
-    devices = jax.local_devices() if devices is None else devices
     k_start, k_random = jax.random.split(key)
     dtype = jnp.result_type(float)
     q0 = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
     st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), names[0] if configs is None else "arc",
                                   gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
-    mesh, q = _lanes(jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH)), devices)
-    shared = (dyn, configs, box, setup)
+    q = jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH))
+    mesh, put, shared = _lanes(n_starts, (dyn, configs, box, setup), devices)
 
     opt = optax.adam(learning_rate)
     opt_state = opt.init(q)
@@ -265,8 +272,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     start = time.perf_counter()
     bar = progress_bar(n_iters + 1, f"worst-case search {'+'.join(names)}", progress)
     for it in range(n_iters + 1):
-        value, status, grad = _value_and_grad(st, init, mesh, *shared, q)
-        value, status = np.asarray(value), np.asarray(status)
+        value, status, grad = fetch(_value_and_grad(st, init, mesh, *shared, put(q)))
         history.append(value)
         statuses.append(status)
         points.append(np.asarray(q))
@@ -274,8 +280,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
         bar.update(1)
         if it == n_iters:
             break
-        usable = jnp.isfinite(grad) & jnp.asarray(_stable(status))[..., None]
-        ascent = jnp.where(usable, -grad, 0.0)  # optax minimises; Adam is invariant to the scale
+        usable = np.isfinite(grad) & _stable(status)[..., None]
+        ascent = jnp.asarray(np.where(usable, -grad, 0.0))  # optax minimises; Adam is invariant to the scale
         with jax.numpy_dtype_promotion("standard"):  # optax mixes Python floats and int32 counts
             updates, opt_state = opt.update(ascent, opt_state, q)
         q = _project(optax.apply_updates(q, updates))
@@ -285,8 +291,9 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     n_random = n_starts * (n_iters + 1)
     start = time.perf_counter()
     q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
-    mesh_r, q_r = _lanes(jnp.broadcast_to(q_random, (n_c,) + q_random.shape), devices)
-    random_rms, random_status = (np.asarray(a) for a in _forward(st, init, mesh_r, *shared, q_r))
+    mesh_r, put_r, shared_r = _lanes(n_random, (dyn, configs, box, setup), devices)
+    random_rms, random_status = fetch(_forward(st, init, mesh_r, *shared_r,
+                                               put_r(jnp.broadcast_to(q_random, (n_c,) + q_random.shape))))
     random_s = time.perf_counter() - start
 
     hist, stat, pts = np.stack(history, axis=1), np.stack(statuses, axis=1), np.stack(points, axis=1)

@@ -1,7 +1,12 @@
 """Batched robustness study: five controllers x two scenarios over N uncertainty cases.
 
     python experiments/robustness.py [--cases 4096] [--t-final 2] [--scenarios matched realistic]
-                                     [--out results/robustness]
+                                     [--out results/robustness] [--num-processes N]
+
+Across processes: ``--num-processes N`` starts N local workers on 127.0.0.1
+(1 CPU device each; ``--devices-per-process``); on a cluster, run one process
+per host with ``--coordinator HOST:PORT --num-processes N --process-id I``,
+or ``--coordinator auto`` under SLURM / Open MPI.  Process 0 writes the results.
 
 Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
   matched    reduced valve, continuous control, bounded d~: the paper's assumptions;
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -32,7 +38,7 @@ import numpy as np
 
 import ehs_jax as ej
 
-N_DEVICES = ej.use_host_devices()  # before JAX starts: shard the cases over every core
+ej.use_host_devices()  # before JAX starts: shard the cases over every core (an XLA_FLAGS setting wins)
 ej.enable_x64()
 ej.use_compilation_cache()  # a re-run loads its compiled programs from disk
 
@@ -147,6 +153,20 @@ def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
     return paths
 
 
+def _save_scenario(args, s_name, results, cases, t_settle, report) -> list:
+    """One scenario's figures, and the JSON so far (a long run interrupted later keeps what it finished)."""
+    figures = _figures(args.out, s_name, results, cases) if {"arc", "drc"} <= set(results) else []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ej.plot_metric_cdf({LABELS[c]: r for c, r in results.items()}, ax=ax,
+                       title=f"{s_name}: rms tracking error after {t_settle:g} s, {args.cases} cases")
+    fig.tight_layout()
+    figures.append(args.out / f"cdf_{s_name}.png")
+    save_figure_atomic(fig, figures[-1], dpi=100)
+    plt.close(fig)
+    write_json_atomic(args.out / "robustness.json", report)
+    return figures
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", type=int, default=4096)
@@ -162,9 +182,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--search-scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS),
                     help="scenarios that get a worst-case search (worst_case is null in the others)")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    ej.distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
+    if not ej.distributed.from_arguments(args, [__file__, *(sys.argv[1:] if argv is None else argv)]):
+        return {}  # the workers ran the study
+    main_process = ej.distributed.is_main()
     big = args.cases >= 1024
     starts = args.search_starts or (8 if big else 4)
     iters = args.search_iters or (5 if big else 2)
@@ -189,7 +213,7 @@ def main(argv=None) -> dict:
                               "groups": _search_groups(args.controllers), "same_starts_for_all": True,
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
-        "devices": N_DEVICES, "machine": platform.machine(), "jax": jax.__version__,
+        "devices": jax.device_count(), "processes": jax.process_count(), "machine": platform.machine(), "jax": jax.__version__,
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1",
                   "max_pressure": "1 (|P_L| / stall pressure)", "force_limit_frac": "1 (of the time)"},
         "percentiles": "over stable cases; unstable counted separately",
@@ -226,20 +250,13 @@ def main(argv=None) -> dict:
                     rows[c]["worst_case"] = wc.as_dict()
         report["scenarios"][s_name] = {"controllers": rows, "save_dt": save_dt}
         _table(s_name, rows)
-        if {"arc", "drc"} <= set(results):
-            figures += _figures(args.out, s_name, results, cases)
-        fig, ax = plt.subplots(figsize=(6, 4))
-        ej.plot_metric_cdf({LABELS[c]: r for c, r in results.items()}, ax=ax,
-                           title=f"{s_name}: rms tracking error after {t_settle:g} s, {args.cases} cases")
-        fig.tight_layout()
-        figures.append(args.out / f"cdf_{s_name}.png")
-        save_figure_atomic(fig, figures[-1], dpi=100)
-        plt.close(fig)
-        del results
-        # after every scenario, so that a long run interrupted later keeps what it finished
         report["wall_s"] = time.perf_counter() - t_start
         report["complete"] = s_name == args.scenarios[-1]
-        write_json_atomic(args.out / "robustness.json", report)
+        if main_process:  # one writer across processes: every process holds the same results
+            figures += _save_scenario(args, s_name, results, cases, t_settle, report)
+        del results
+    if not main_process:
+        return report
     print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
     broken = [(c, n) for c, n in violated if n]
     if broken:

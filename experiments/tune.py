@@ -1,6 +1,6 @@
 """Gradient-based gain tuning on the tuning benchmark, validated on held-out cases.
 
-    python experiments/tune.py [--cases 64] [--heldout 1024] [--steps N] [--out results/tune]
+    python experiments/tune.py [--cases 64] [--heldout 1024] [--steps N] [--out results/tune] [--num-processes N]
 
 The benchmark (fixed so that runs compare): the design notes' plant and
 uncertainty set with Stribeck friction in the true plant; d = d_n + a sin(w t +
@@ -46,18 +46,26 @@ and max |u| <= u_max; if none holds, the last step is backed off toward the
 start (ej.back_off) until one does.  Writes OUT/tune.json, OUT/tune.png and
 OUT/{arc,pid}_gains.json (loadable with ej.load_gains); a checkpoint per
 controller lets --resume continue an interrupted run.
+
+Across processes (``--num-processes N`` locally, or ``--coordinator``,
+``--num-processes``, ``--process-id`` on a cluster; ehs_jax.distributed)
+every batch is split over every process's devices, each step's gradient is
+reduced across them, and every process holds the same gains after every
+step.  Process 0 writes the checkpoints and the results; --resume reads the
+checkpoint on every process (on a cluster, OUT must be a shared directory).
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 from pathlib import Path
 
 import ehs_jax as ej
 
-N_DEVICES = ej.use_host_devices()  # before JAX starts: shard the cases over every core
+ej.use_host_devices()  # before JAX starts: shard the cases over every core (an XLA_FLAGS setting wins)
 ej.enable_x64()
 ej.use_compilation_cache()  # a re-run loads its compiled programs from disk
 
@@ -178,7 +186,11 @@ def main() -> None:
     ap.add_argument("--tight-cases", type=int, default=256, help="held-out cases re-run at a 100x tighter tolerance")
     ap.add_argument("--checkpoint-every", type=int, default=2)
     ap.add_argument("--resume", action="store_true", help="continue from OUT/*_checkpoint.npz")
+    ej.distributed.add_arguments(ap)
     args = ap.parse_args()
+    if not ej.distributed.from_arguments(args, [__file__, *sys.argv[1:]]):
+        return  # the workers ran the job
+    main_process = ej.distributed.is_main()
     start = time.perf_counter()
     k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
     heldout = ej.tuning_cases(k_heldout, args.heldout)
@@ -213,7 +225,8 @@ def main() -> None:
         at_dt, _ = _evaluate(half, controller, tuned, args.t_final, label=f"tuned, {half.n} cases, default")
         at_half, _ = _evaluate(half, controller, tuned, args.t_final, numerics=TIGHT,
                                label=f"tuned, {half.n} cases, rtol/100")
-        ej.save_gains(args.out / f"{controller}_gains.json", tuned)
+        if main_process:
+            ej.save_gains(args.out / f"{controller}_gains.json", tuned)
         ratio = before["mean_rms_e"] / after["mean_rms_e"] if after["mean_rms_e"] else None
         report[controller] = {
             "initial_gains": ej.gains_to_dict(initial[controller]), "tuned_gains": ej.gains_to_dict(tuned),
@@ -233,7 +246,7 @@ def main() -> None:
                    "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
                    "t_settle": args.t_final / 2, "u_max": U_MAX,
                    "reference": "0.05 sin(2 pi t) m", "disturbance": "d_n + a sin(w t + phi), a < 1.4, w in [2, 20]",
-                   "tuned": list(runs["ARC"].space.names), "devices": N_DEVICES, "machine": platform.processor()
+                   "tuned": list(runs["ARC"].space.names), "devices": jax.device_count(), "processes": jax.process_count(), "machine": platform.processor()
                    or platform.machine(), "jax": jax.__version__},
         # the issue's schema: the ARC run at the top level, PID beside it
         "initial_gains": arc["initial_gains"], "tuned_gains": arc["tuned_gains"],
@@ -251,6 +264,8 @@ def main() -> None:
                                    if arc["heldout_after"]["mean_rms_e"] else None),
         "wall_s": time.perf_counter() - start,
     }
+    if not main_process:
+        return
     write_json_atomic(args.out / "tune.json", data)
     _figure(runs, rms, args.out / "tune.png")
     print(f"\nARC: {arc['improvement']:.1f}x lower held-out mean rms_e; tuned ARC vs tuned PID "

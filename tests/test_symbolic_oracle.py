@@ -292,7 +292,7 @@ def test_closed_loop_scipy_on_symbolic_law_matches_simulate(oracle, model, bound
 def test_symbolic_flop_count_is_reported(oracle, record_property):
     count = sl.symbolic_flop_count()
     print(f"\nsymbolic law, sympy.count_ops after cse: u {count['u']}, all outputs {count['all']} "
-          "(autodiff law: 1606)")
+          "(autodiff law: 1594)")
     record_property("symbolic_ops_u", count["u"])
     record_property("symbolic_ops_all", count["all"])
     assert isinstance(count["u"], int) and isinstance(count["all"], int)
