@@ -12,7 +12,8 @@ from .cylinder import (CylinderParams, bulk_modulus, chamber_pressures, chamber_
                        natural_frequency, orifice_flow, plant_rhs_two_chamber, port_flows, specific_volume)
 from .loop import PLANTS
 from .grouping import Pilot
-from .devices import case_sharding, devices_dividing, fetch, per_device, place, use_compilation_cache, use_host_devices
+from .devices import (case_sharding, devices_dividing, fetch, per_device, place, replicate, use_compilation_cache,
+                      use_host_devices)
 from . import distributed
 from .disturbances import ConstantDisturbance, MultisineDisturbance, SinusoidalDisturbance
 from .integrators import STAGES, rk4_stability, rk4_step
@@ -40,7 +41,7 @@ __all__ = [
     "DISTURBANCE_KINDS", "Cases", "CylinderSpreads", "Spreads", "broadcast_cylinder", "case_count", "sample_cases",
     "CylinderParams", "bulk_modulus", "chamber_pressures", "chamber_volumes", "check_cylinder", "load_pressure",
     "natural_frequency", "orifice_flow", "plant_rhs_two_chamber", "port_flows", "specific_volume", "PLANTS", "MultisineDisturbance", "Pilot",
-    "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "place", "fetch",
+    "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "place", "replicate", "fetch",
     "distributed", "plot_envelopes", "plot_metric_cdf", "plot_theta_envelopes", "plot_V4_bound",
     "CaseMetrics", "SearchBox", "WorstCase", "cases_from_unit", "worst_case_search",
     "BENCHMARK_CONTROLLERS", "Benchmark", "benchmark_metrics", "compare_controllers", "default_benchmark",

@@ -16,7 +16,7 @@ import os
 import re
 
 __all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "place",
-           "fetch"]
+           "replicate", "fetch"]
 
 
 def use_host_devices(n: int | None = None) -> int:
@@ -158,6 +158,18 @@ def place(tree, sharding):
         return jax.device_put(np.asarray(leaf), sharding)
 
     return jax.tree_util.tree_map(put, tree)
+
+
+def replicate(tree, mesh):
+    """``tree`` as a shared (replicated) input of a program on ``mesh``.
+
+    As it is when mesh holds only this process's devices (jit places it);
+    across processes, put on every device of mesh with :func:`place`.
+    """
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(mesh, PartitionSpec())
+    return tree if sharding.is_fully_addressable else place(tree, sharding)
 
 
 def fetch(tree):

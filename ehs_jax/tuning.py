@@ -33,13 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
-from jax.sharding import NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import Scenario, _batch_on, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count, sample_cases
-from .devices import case_sharding, fetch, per_device, place
+from .devices import case_sharding, fetch, per_device, place, replicate
 from .io import atomic_path, params_to_dict, write_json_atomic
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
@@ -596,16 +595,9 @@ class LossProgram(NamedTuple):
     unravel: Callable
 
     def _placed(self, flat, cases) -> tuple:
-        """(the mesh of the devices that divide this batch, (dyn, base, flat) replicated there, the cases split).
-
-        In one process the shared inputs go as they are (jit places them);
-        across processes every input of a program must be a global array.
-        """
+        """(the mesh of the devices that divide this batch, (dyn, base, flat) replicated there, the cases split)."""
         sharding = case_sharding(case_count(cases), self.mesh)
-        shared = (self.dyn, self.base, flat)
-        if not sharding.is_fully_addressable:
-            shared = place(shared, NamedSharding(sharding.mesh, PartitionSpec()))
-        return sharding.mesh, shared, place(cases, sharding)
+        return sharding.mesh, replicate((self.dyn, self.base, flat), sharding.mesh), place(cases, sharding)
 
     def _call(self, program, flat, cases):
         mesh, (dyn, base, flat), cases = self._placed(flat, cases)

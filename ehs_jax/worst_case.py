@@ -23,14 +23,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import NamedSharding, PartitionSpec
 
 from ._progress import progress_bar
 from .batch import MATCHED, Scenario, _run_case, prepare_batch
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, broadcast_cylinder
 from .cylinder import CylinderParams
-from .devices import case_sharding, fetch, per_device, place
+from .devices import case_sharding, fetch, per_device, place, replicate
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
@@ -198,8 +197,7 @@ def _lanes(n: int, shared: tuple, devices) -> tuple:
     sharding = case_sharding(n, devices, axis=1)
     if sharding.mesh.size == 1:
         return sharding.mesh, lambda q: q, shared
-    return (sharding.mesh, lambda q: place(q, sharding),
-            place(shared, NamedSharding(sharding.mesh, PartitionSpec())))
+    return sharding.mesh, lambda q: place(q, sharding), replicate(shared, sharding.mesh)
 
 
 def _family(controllers) -> tuple[list, Any]:
