@@ -1,6 +1,6 @@
 """Across processes on one machine: 1 process x 2 devices against 2 processes x 1 device.
 
-    python experiments/scaling.py [--cases 512] [--t-final 0.5] [--repeats 3] [--out results/scaling]
+    python experiments/scaling.py [--cases 128] [--t-final 0.1] [--repeats 3] [--out results/scaling]
 
 The same ``ej.run_batch`` (ARC, matched scenario, default engine, the same
 cases) runs in one process with two CPU devices, then across two local
@@ -62,8 +62,8 @@ def _measure(args) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", type=int, default=512)
-    ap.add_argument("--t-final", type=float, default=0.5)
+    ap.add_argument("--cases", type=int, default=128)
+    ap.add_argument("--t-final", type=float, default=0.1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("results/scaling"))
