@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 import time
 
+from .distributed import is_main
+
 
 class _PlainBar:
     """Fallback for when tqdm (an optional extra) is missing: a line every ~10 s."""
@@ -39,15 +41,9 @@ class _NoBar:
         pass
 
 
-def _process_index() -> int:
-    import jax
-
-    return jax.process_index()
-
-
 def progress_bar(total: int, desc: str = "", enabled: bool = True):
     """An object with update(k), set_postfix_str(s) and close(); shown on process 0 only (across processes)."""
-    if not enabled or _process_index() != 0:
+    if not enabled or not is_main():
         return _NoBar()
     try:
         from tqdm.auto import tqdm

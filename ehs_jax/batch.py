@@ -250,12 +250,12 @@ def _pick_stages(stages: str, case_steps: int) -> str:
     return "unrolled" if case_steps >= UNROLL_CASE_STEPS else "scan"
 
 
-def _chunks(n: int, chunk_size: int, n_devices: int) -> tuple[int, list[np.ndarray]]:
+def _chunks(n: int, chunk_size: int, n_devices: int) -> list[np.ndarray]:
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     size = -(-min(chunk_size, n) // n_devices) * n_devices  # a multiple of the device count
     # pad the last chunk with copies of the last case: one compiled shape for every chunk
-    return size, [np.minimum(np.arange(s, s + size), n - 1) for s in range(0, n, size)]
+    return [np.minimum(np.arange(s, s + size), n - 1) for s in range(0, n, size)]
 
 
 def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
@@ -321,14 +321,14 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())
     placed = place(dyn, replicate)  # the programs' copy; dyn itself stays process-local
-    size, index = _chunks(n, chunk_size, len(devices))
+    index = _chunks(n, chunk_size, len(devices))
     name = controller if isinstance(controller, str) else repr(controller)
 
     start = time.perf_counter()
     order = None
     grouped = None
     if group is not None and st.solver.adaptive and st.n_sub == 0:
-        grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))[1]
+        grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))
     if grouped is not None and len(grouped) > 1:
         pilot, _ = _run_chunks(group.static(st), init, placed, cases, index, shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)

@@ -38,7 +38,7 @@ import tempfile
 import time
 from typing import NamedTuple
 
-__all__ = ["initialize", "launch_local", "add_arguments", "from_arguments", "is_main", "Processes"]
+__all__ = ["initialize", "launch_local", "add_arguments", "from_arguments", "is_main", "processes", "Processes"]
 
 
 class Processes(NamedTuple):
@@ -50,7 +50,8 @@ class Processes(NamedTuple):
     devices: int
 
 
-def _processes() -> Processes:
+def processes() -> Processes:
+    """This process's :class:`Processes` (one process: index 0 of 1)."""
     import jax
 
     return Processes(jax.process_index(), jax.process_count(), jax.local_device_count(), jax.device_count())
@@ -131,7 +132,7 @@ def initialize(*, coordinator: str | None = None, num_processes: int | None = No
                                    process_id=process_id, **kw)
     else:
         jax.distributed.initialize(**kw)
-    return _processes()
+    return processes()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -39,6 +39,7 @@ from .batch import Scenario, _batch_on, _run_case, prepare_batch, summarize
 from .benchmark import Benchmark, default_benchmark
 from .cases import Cases, case_count, sample_cases
 from .devices import case_sharding, fetch, per_device, place, replicate
+from .distributed import is_main
 from .io import atomic_path, params_to_dict, write_json_atomic
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
@@ -847,8 +848,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         bar.set_postfix_str(f"loss {last:.4g} um" if last is not None else "rejected")
         bar.update(1)
         # one writer across processes: every process holds the same state
-        if path is not None and jax.process_index() == 0 and (state.step % checkpoint_every == 0
-                                                              or state.step == n_steps):
+        if path is not None and is_main() and (state.step % checkpoint_every == 0 or state.step == n_steps):
             _save_checkpoint(path, state, config)
     bar.close()
     wall = time.perf_counter() - start

@@ -195,8 +195,6 @@ def _lanes(n: int, shared: tuple, devices) -> tuple:
     too); only the compiled programs see them split over the devices.
     """
     sharding = case_sharding(n, devices, axis=1)
-    if sharding.mesh.size == 1:
-        return sharding.mesh, lambda q: q, shared
     return sharding.mesh, lambda q: place(q, sharding), replicate(shared, sharding.mesh)
 
 

@@ -32,7 +32,6 @@ def _measure(args) -> dict:
     ej.enable_x64()
     import jax
     import numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     setup = ej.default_benchmark()
     cases = ej.sample_cases(jax.random.key(args.seed), args.cases, model=setup.model, bounds=setup.bounds)
@@ -46,8 +45,7 @@ def _measure(args) -> dict:
         res = run()
         walls.append(time.perf_counter() - start)
     # the gather alone: a batch's metrics as a global array split over every device, fetched whole
-    mesh = Mesh(np.array(jax.devices()), ("cases",))
-    spread = ej.place(res.metrics, NamedSharding(mesh, PartitionSpec("cases")))
+    spread = ej.place(res.metrics, ej.case_sharding(args.cases))
     gathers = []
     for _ in range(max(args.repeats, 5)):
         start = time.perf_counter()

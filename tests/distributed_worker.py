@@ -29,8 +29,7 @@ ej.enable_x64()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-where = ej.distributed.Processes(jax.process_index(), jax.process_count(), jax.local_device_count(),
-                                 jax.device_count())
+where = ej.distributed.processes()
 if args.die_before_gather and where.index == 1:
     os._exit(3)
 T, SETTLE = 0.02, 0.01
