@@ -9,10 +9,9 @@ counts each case's steps over a short initial stretch, and
 :func:`~ehs_jax.run_batch` then chunks the cases in decreasing count: each
 chunk holds cases of similar difficulty.  Results come back in the original
 order.  Grouped chunks are also smaller (``Pilot.chunk_size``): a chunk of
-similar cases loses little to lockstep, and what a small chunk loses in
-per-step overhead the shorter lockstep more than repays (measured on 1024
-matched cases x 2 s, 2 devices: 228 s in one chunk of 1024, 113 s, 109 s and
-112 s in chunks of 128, 64 and 32; docs/engine.md).
+similar cases loses little to lockstep, and the shorter lockstep repays
+what a small chunk loses in per-step overhead (measurements in
+docs/engine.md, "Chunking a grouped batch").
 """
 
 from __future__ import annotations
