@@ -23,7 +23,8 @@ gradient ascent, ``ej.worst_case_search``; the ARC family in one joint search
 from the same starts, PID alone) and random sampling at the same number of
 simulations, and re-runs every failed case (DIVERGED or MAX_STEPS) under a
 tight reference (Dopri8 at rtol = atol = 1e-10): a case counts as unstable
-only if it diverges there too.  Writes OUT/robustness.json and OUT/*.png.
+only if it diverges there too.  A case that used up its step budget at the
+force limit is counted apart, not re-run.  Writes OUT/robustness.json and OUT/*.png.
 """
 
 from __future__ import annotations
@@ -55,8 +56,12 @@ SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "max_pressure", "force_limit_frac")
 
 
-REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=2_000_000)
-"""The tight reference that decides whether a failed case is unstable."""
+REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=1_000_000)
+"""The tight reference that decides whether a failed case is unstable.
+
+Its budget is above the 645k steps the hardest clean matched case traced took
+over 2 s (near the stall pressure, docs/trust.md); a case that uses it up
+stays undecided (``max_steps_at_reference``)."""
 
 
 def _save_dt(t_final: float, scenario: ej.Scenario, points: int = 200) -> float:
@@ -77,9 +82,19 @@ def _search_groups(controllers) -> list[list[str]]:
 
 
 def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 16) -> dict:
-    """Re-run a controller's failed cases under the tight reference: integrator artefact or instability."""
-    idx = np.flatnonzero(np.asarray(res.metrics.failed))
-    out = {"n": int(idx.size), "reference": REFERENCE, "still_unstable": 0, "cases": idx.tolist()}
+    """Re-run a controller's failed cases under the tight reference: integrator artefact or instability.
+
+    A case that used up its step budget at the force limit is not re-run: |P_L| at the stall
+    pressure takes u ~ 1/g3 without bound, outside the model (7), where a tighter tolerance only
+    needs more steps.  It is counted in ``force_limited_max_steps``, undecided.
+    """
+    status = np.asarray(res.metrics.status)
+    failed = np.asarray(res.metrics.failed)
+    stuck_at_limit = (((status & int(ej.Status.MAX_STEPS)) != 0) & ((status & int(ej.Status.FORCE_LIMITED)) != 0)
+                      & ((status & int(ej.Status.DIVERGED)) == 0))
+    idx = np.flatnonzero(failed & ~stuck_at_limit)
+    out = {"n": int(failed.sum()), "rechecked": int(idx.size), "force_limited_max_steps": int(stuck_at_limit.sum()),
+           "reference": REFERENCE, "still_unstable": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
     if idx.size == 0:
         return out
     # padded to whole blocks (repeats of the cases): one compiled shape for any count
@@ -123,12 +138,13 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle,
 def _table(name: str, rows: dict) -> None:
     print(f"\n{name}: percentiles over stable cases (rms_e and max_e after t_settle)")
     print(f"{'controller':<9} {'rms p50':>9} {'rms p95':>9} {'rms max':>9} {'max_e p95':>10} {'max|u| p95':>10} "
-          f"{'failed':>9} {'at ref':>8} {'force-lim':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
+          f"{'failed':>9} {'re-run':>7} {'at ref':>7} {'force-lim':>9} {'worst rms':>10} {'x random':>9}   [um, mA]")
     for c, r in rows.items():
         rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
-              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable_recheck']['n']:9d} {r['unstable_recheck']['still_unstable']:8d} "
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable_recheck']['n']:9d} {r['unstable_recheck']['rechecked']:7d} "
+              f"{r['unstable_recheck']['still_unstable']:7d} "
               f"{r['force_limited']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
@@ -217,8 +233,10 @@ def main(argv=None) -> dict:
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1",
                   "max_pressure": "1 (|P_L| / stall pressure)", "force_limit_frac": "1 (of the time)"},
         "percentiles": "over stable cases; unstable counted separately",
-        "unstable_recheck": "each controller's failed cases (DIVERGED or MAX_STEPS) re-run under the reference: "
-                            "still_unstable of n diverge there too; the others are integrator artefacts",
+        "unstable_recheck": "each controller's n failed cases (DIVERGED or MAX_STEPS): the rechecked ones re-run "
+                            "under the reference, still_unstable of them diverge there too and max_steps_at_reference "
+                            "stay undecided; force_limited_max_steps used up the budget at the force limit and "
+                            "are not re-run",
     }, "scenarios": {}}
     figures, violated = [], []
     for s_name in args.scenarios:
