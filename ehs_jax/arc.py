@@ -169,12 +169,13 @@ def _partials(fn, P: _Point, law: _Law):
 
     * "sparse": one jvp per direction over only the leaves it moves, so a
       unit direction costs only the operations that depend on its
-      coordinate (XLA merges the repeated primal work).  Fewest flops: the
-      choice for forward simulation.
+      coordinate (XLA merges the repeated primal work).  Fewest flops, and
+      the cheaper one to differentiate as well: the default of simulation
+      and of tuning's forward and reverse modes.
     * "dense": one jvp vmapped over the stacked directions.  A smaller
-      program with more flops (2.3x for u); an independent evaluation of the
-      same partials, and the choice when a program's size matters more than
-      its run time.
+      program with more flops; an independent evaluation of the same
+      partials, and the choice when a program's size matters more than its
+      run time.
 
     The theta_hat partials are not here: the law uses them only in fixed
     combinations (d alpha/d theta_hat) . v, one jvp each (:func:`_theta_derivative`).
@@ -335,8 +336,8 @@ def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantP
       g: gains.  b: uncertainty bounds.
       config: which terms are active (default: the paper's ARC with the
         theory-conformant robust terms).
-      partials: "sparse" (fewest flops, default) or "dense" (cheaper to
-        differentiate); the same law either way.
+      partials: "sparse" (fewest flops, differentiated or not; default) or
+        "dense" (a smaller program); the same law either way (:func:`_partials`).
     Returns:
       u [A], theta_hat_dot (3,), diag: dict with z2, z3, z4, V4, alpha2,
       alpha3, u_a, u_s, h2, h3, h4, Q_L, e1, tau4 (3,).

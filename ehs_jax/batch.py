@@ -44,9 +44,10 @@ Array = Any
 
 UNROLL_CASE_STEPS = 5e7
 """Batch size x plant steps from which ``run_batch(stages="auto")`` unrolls the
-RK4 stages.  On the 2-core reference machine unrolling adds ~5 s of compile and
-saves ~2e-7 s per case-step, so it pays from ~2.5e7 case-steps; the threshold
-leaves a margin for slower compilers."""
+RK4 stages.  Unrolling adds a fixed compile time and saves a fixed time per
+case-step, so it pays beyond a break-even number of case-steps; the threshold
+sits above the measured break-even (docs/history.md), a margin for slower
+compilers."""
 
 
 class Scenario(NamedTuple):
@@ -295,7 +296,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
       stages: "rk4"'s stage layout, "scan", "unrolled" or "auto" (default):
         unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
-        ~1.5x faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
+        faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
       group: a :class:`~ehs_jax.Pilot` that orders the cases by difficulty
         and then chunks them in its smaller ``chunk_size`` (adaptive
         continuous-control runs of more cases than devices; one extra

@@ -53,11 +53,11 @@ def use_host_devices(n: int | None = None) -> int:
 def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
     """Keep compiled programs on disk, so a re-run skips XLA compilation.
 
-    A batch simulation compiles for 10-20 s per static configuration (the
-    ARC law is a large program); with the cache a second run of the same
-    experiment can load XLA's compiled program instead of compiling it
-    (tracing still runs, about half of the cold time; experiments/benchmark.py
-    measures both and has not yet shown a gain in one process).
+    A batch simulation compiles once per static configuration, and the ARC
+    law is a large program; with the cache a later run of the same
+    experiment loads XLA's compiled program instead of compiling it.
+    Tracing still runs, so the cache saves XLA's share of a cold compile
+    only (experiments/benchmark.py measures the cold and the cached compile).
     Entries are keyed by the program and the JAX/XLA version, so a stale one
     is never reused.  ``path`` defaults to ``$EHS_JAX_CACHE`` or
     ``~/.cache/ehs_jax/xla``; only programs that took at least

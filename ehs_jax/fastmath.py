@@ -1,21 +1,20 @@
 """Elementary functions for the closed loop's hot path, in vectorizable float64.
 
-XLA's CPU backend evaluates float64 ``sin``/``cos`` one element at a time
-(8.6 ns per element on the 2-core reference machine, against 0.7 ns for
-``exp`` or ``tanh``), and the closed loop calls them at every RK4 stage: the
-8-tone multisine disturbances and the sinusoidal references of a batch took
-about a quarter of a case-step's run time (profiled).  :func:`sincos`
-computes both from one argument reduction and two short polynomials, all
-multiply-adds and selects that XLA vectorizes (1.2 ns per element).
+XLA's CPU backend evaluates float64 ``sin``/``cos`` one element at a time,
+far slower per element than ``exp`` or ``tanh``, and the closed loop calls
+them at every RK4 stage (the multisine disturbances and the sinusoidal
+references).  :func:`sincos` computes both from one argument reduction and
+two short polynomials, all multiply-adds and selects that XLA vectorizes
+(the timings are in docs/history.md).
 
 Accuracy of :func:`sincos` (tests/test_fastmath.py, against the x87
-long-double ``sin``/``cos``): within 0.78 ulp for |x| < 3.2e6 (``jnp.sin``:
-0.52), i.e. round-off.  The argument is reduced as in fdlibm's
+long-double ``sin``/``cos``): within one ulp for |x| < 3.2e6, i.e.
+round-off.  The argument is reduced as in fdlibm's
 ``__ieee754_rem_pio2``: pi/2 split into 31 + 32 + 53 bits, x - k pi/2
 carried as a head and a tail, exact while the quadrant count k =
-round(2x/pi) has at most 21 bits.  Beyond that the reduction loses bits
-(measured: 128 ulp at |x| ~ 1e7, 4.5e4 ulp = 1e-11 relative at 1e9).  The
-kernels are fdlibm's ``__kernel_sin``/``__kernel_cos`` on |r| <= pi/4.
+round(2x/pi) has at most 21 bits.  Beyond that the reduction loses bits,
+the more the larger |x|.  The kernels are fdlibm's
+``__kernel_sin``/``__kernel_cos`` on |r| <= pi/4.
 Other dtypes fall back to ``jnp.sin``/``jnp.cos``.
 
 Derivatives are exact by construction (a custom JVP: sin' = cos, cos' = -sin),

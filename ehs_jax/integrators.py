@@ -29,8 +29,8 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, st
     program; tracing it dominates compile time).  ``stages`` picks how XLA
     compiles that scan: "scan" keeps a loop of four iterations (the shortest
     compile); "unrolled" writes the four stages out (``unroll=4``), which lets
-    XLA fuse across stages: about 1.5x faster per step for the batched closed
-    loop on CPU, for about twice the XLA compile time (experiments/benchmark.py).
+    XLA fuse across stages: faster per step for the batched closed loop on
+    CPU, for a longer XLA compile (experiments/benchmark.py measures both).
     Both evaluate the same arithmetic, so they agree to round-off.
 
     With ``has_aux`` f returns (dy, aux) and the step returns (y_next, aux of
@@ -51,11 +51,7 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, st
 
     # k and acc start with the batch/tangent structure of y: one pass of
     # scan's vmap/jvp rules (see _tree.anchor); aux is the scan's per-stage
-    # output, so nothing traces f ahead of the scan.  (Elementwise zeros,
-    # flat * 0, save the anchor's per-step reduction, 24 flop per case-step
-    # of the then 19,937 counted on one case, but measured no faster: unrolled
-    # 1.307e6 vs 1.314e6 / 1.319e6 case-steps/s, the stage loop 6.72e5 vs
-    # 7.07e5 / 7.14e5, 4096 x 5000.)
+    # output, so nothing traces f ahead of the scan.
     zeros = anchored_zeros(flat, flat)
     coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype))
     (_, incr), aux = jax.lax.scan(stage, (zeros, zeros), coeffs, unroll=4 if stages == "unrolled" else 1)

@@ -3,11 +3,10 @@
 ehs_jax simulates in float64 by default.  The SI state spans about 16
 decades (x_v ~ 1e-5 m, P_L ~ 1e6 Pa) and the balanced gains some 40
 (w3 ~ 1e-16, gamma3 ~ 1e22): all inside float32's range, so float32 runs,
-but with 7 digits through the law's nested partials.  Measured against
-float64 on the same 1024 ARC cases over 0.5 s (experiments/precision.py,
-2-core CPU): the rms error differs by 4.7e-5 relative (median; p95 2.3e-4,
-max 9e-4), the peak current by 2e-5 (median) but by 98 % on one case at the
-stiff corner of Omega_theta, for 1.1-1.2x the speed.  JAX starts in float32,
+but with 7 digits through the law's nested partials: its metrics depart
+from float64's by little on most cases and by far more on cases at the
+stiff corner of Omega_theta, for little speed on the CPU
+(experiments/precision.py measures both).  JAX starts in float32,
 so entry points (experiments, notebooks, tests) call :func:`enable_x64` once,
 explicitly, before creating any array.  Importing ehs_jax never changes it.
 """

@@ -424,7 +424,7 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
       adjoint: how gradients pass through an adaptive solve: "reverse"
         (``jax.grad``, checkpointed; default) or "forward" (``jax.jvp``, ``jacfwd``).
       stages: RK4's stage layout, "scan" (default; shortest compile) or
-        "unrolled" (~1.5x faster per step, ~2x compile time).
+        "unrolled" (faster per step, longer compile; :func:`~ehs_jax.rk4_step`).
       check_dt: "rk4" with concrete inputs: refuse a dt for which RK4 is
         unstable on a stable linear mode of the closed loop at t = 0.
     The loop:

@@ -36,8 +36,8 @@ DEFAULT_RTOL = 1e-6
 DEFAULT_ATOL = 1e-6
 """The default engine: Tsit5 at rtol = atol = 1e-6, the loosest tolerance at
 which rms_e lies within 1e-3 of a Dopri8 reference on both benchmarks of
-``experiments/convergence.py`` (64 cases each; rtol 1e-5 is 1.9e-3 off on the
-tuned-gains batch).  See ``results/convergence/convergence.json``."""
+``experiments/convergence.py`` (64 cases each;
+``results/convergence/convergence.json``, read in docs/engine.md, "Defaults")."""
 DEFAULT_MAX_STEPS = 100_000
 DEFAULT_DT0 = 1e-6
 """The initial step [s] of an adaptive run when dt is None.  The PI controller
@@ -61,7 +61,7 @@ def _diffrax_solver(name: str):
 @dataclass(frozen=True)
 class FixedStep:
     """Classical RK4 at a fixed step dt [s]; ``stages`` lays out its four stages
-    ("scan": shortest compile; "unrolled": fused by XLA, ~1.5x faster per step)."""
+    ("scan": shortest compile; "unrolled": fused by XLA, faster per step)."""
 
     dt: float
     stages: str = "scan"

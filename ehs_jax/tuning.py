@@ -250,10 +250,10 @@ class PeakScreen(NamedTuple):
 
     The held-out requirement max |u| <= u_max is a maximum over ~1000 plants,
     and in the tuning benchmark the peaks occur in the first ~0.1 s (the
-    plant starts at rest, unloaded, against d_n and the model mismatch:
-    measured, the 0.1 s maximum over 1024 held-out cases equals the 2 s one
-    at every iterate of a tuning run).  A training batch of 16 sees about its
-    94th percentile, far below the held-out maximum.  So each step also runs
+    plant starts at rest, unloaded, against d_n and the model mismatch;
+    docs/history.md, "Gain tuning").  The largest peak of a training batch
+    of n cases sits near the n/(n + 1) quantile of the peaks, far below the
+    held-out maximum for a small batch.  So each step also runs
     ``cases`` fresh cases over ``t_final`` (primal only, cheap at this
     horizon), and the ``top_k`` cases of largest score
     max|u| / u_limit + pressure excess enter the loss, with gradient, as
@@ -266,13 +266,13 @@ class PeakScreen(NamedTuple):
     of Omega_theta the planned catch-up of trajectory initialization can ask
     for more force than A P_s; there |P_L| -> P_s, the law's inversion of
     the valve's vanishing flow gain stiffens the loop, and the run diverges
-    at the benchmark's dt (measured on the held-out case that did).
+    at the benchmark's dt.
 
     Screened cases that diverge reject the trial (as the batch's do), beyond
     a tolerance: as many as the starting gains have on the same pool (a pool
     of ~1000 plants reaches that corner, where the design notes' gains
-    diverge on 0-3 of 1024, measured), or ``max_diverged``'s fraction of
-    the batch, if more.
+    themselves diverge on a few), or ``max_diverged``'s fraction of the
+    batch, if more.
     """
 
     cases: int = 1024
@@ -506,8 +506,8 @@ def _loss_fn(st, init, space: GainSpace, loss, mesh, dyn, base, flat, cases: Cas
     gains = _decode(space, base, flat)
     # every case decodes its own copy of the parameters: in reverse mode the
     # cotangent of a parameter shared by a sharded batch would be summed
-    # across devices at every step (a collective per step: measured 12x
-    # slower on 2 CPU devices); per-case copies sum once, after the loop
+    # across devices at every step (a collective per step); per-case copies
+    # sum once, after the loop
     copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
 
     def run(d, b, c, f):
@@ -557,10 +557,9 @@ GRADIENT_MODES = ("primal", "forward", "reverse")
 REVERSE_FROM_CASES = 64
 """Batch size from which ``gradient="auto"`` takes reverse mode.  Forward mode
 carries one tangent per parameter, so its cost per case-step stays put while
-reverse mode's falls with the batch: 14 ARC parameters over 2000 steps, one
-process, 2-core machine: 32 cases 1.92 s forward vs 1.98 s reverse, 64 cases
-3.59 vs 2.49 s (reverse mode compiles ~17 s longer), 256 cases 17 vs 6.0 s
-(experiments/benchmark.py)."""
+reverse mode's falls with the batch (and reverse mode compiles longer); the
+threshold is where reverse mode overtakes forward mode for the 14 ARC
+parameters on the RK4 engine (experiments/benchmark.py; docs/history.md)."""
 
 
 def resolve_gradient(gradient: str, n_cases: int) -> str:
@@ -648,8 +647,8 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
     loss.validate(space.kind)
     base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
     space.check(base)
-    # sparse partials in both modes: since the theta_hat contractions, reverse mode through
-    # them is also faster than through the dense ones (20.7x vs 28.3x the primal, 256 cases)
+    # sparse partials (prepare_batch's default) in both modes: reverse mode through them is
+    # also cheaper than through the dense ones (docs/history.md)
     st, init, dyn = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                                   adjoint="reverse" if mode == "reverse" else "forward", t_settle=t_settle,
@@ -683,7 +682,7 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
         m = fetch(screen_run(trial, pool))
         diverged = np.asarray(m.failed)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
-        # starting gains themselves diverge on a few (measured: 0-3 of 1024): tuning may not add to those
+        # starting gains themselves diverge on a few: tuning may not add to those
         n_start = int(np.sum(fetch(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
         peak, peak_grad, _ = fetch(screen_grad(trial, pool.take(top)))
@@ -770,8 +769,8 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
         or peak terms noisy, so a decay lets the last steps settle.
       gradient: "forward" (jvp over the parameters; faster for small
         batches), "reverse" (checkpointed scan, memory bounded in the
-        horizon; faster for large batches, but its compile takes ~33 s
-        against ~14 s) or "auto" (default): reverse mode for a batch of at
+        horizon; faster for large batches, but slower to compile) or
+        "auto" (default): reverse mode for a batch of at
         least :data:`REVERSE_FROM_CASES` cases, forward mode below, decided
         for the training batch and the screen's top_k separately.
       max_backtracks: consecutive halvings of a rejected step before the
