@@ -3,7 +3,7 @@
     python tests/distributed_worker.py --out OUT.json [--die-before-gather]
         [--coordinator 127.0.0.1:PORT --num-processes N --process-id I]
 
-Runs, on every process: ``run_batch`` on 6 cases (ARC on RK4, PID on the
+Runs, on every process: ``run_batch`` of PID on 6 cases (on RK4 and on the
 default engine), two ``tune`` steps of PID (forward mode) and a
 one-iteration worst-case search.  Process 0 writes what each returned to OUT.json.
 ``--die-before-gather``: process 1 exits (code 3) right before its first
@@ -35,8 +35,9 @@ if args.die_before_gather and where.index == 1:
 T, SETTLE = 0.02, 0.01
 cases = ej.sample_cases(jax.random.key(3), 6)
 out = {"processes": list(where)}
-# ARC on RK4 and PID on the default engine (PID's programs compile in seconds; the plumbing is the same)
-for name, controller, kw in (("rk4", "arc", dict(solver="rk4", dt=2e-5)), ("adaptive", "pid", {})):
+# PID on RK4 and on the default engine: its programs compile in seconds, and the plumbing across processes is
+# the controller's; the ARC law on a 2-device mesh is test_batch's sharded test
+for name, controller, kw in (("rk4", "pid", dict(solver="rk4", dt=2e-5)), ("adaptive", "pid", {})):
     # chunks of 4 over 2 devices: 6 cases make a padded second chunk, and the Pilot reorders them
     res = ej.run_batch(cases, controller, t_final=T, t_settle=SETTLE, chunk_size=4, group=ej.Pilot(chunk_size=4),
                        **kw)

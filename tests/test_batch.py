@@ -221,15 +221,16 @@ _SHARDED = textwrap.dedent("""
                    for a, b in pairs)
         out[solver] = {"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}
     # the adaptive engine runs one program per device (ej.per_device): the same cases, in the same order,
-    # to the tolerance; and a forward-mode tuning gradient likewise
+    # to the tolerance; and a forward-mode tuning gradient likewise.  PID: its programs compile in
+    # seconds, and what is checked (which device runs which case, the order back) is the same code
     tight = dict(rtol=1e-10, atol=1e-10)
-    both = ej.run_batch(cases, "arc", t_final=0.01, chunk_size=4, **tight)
-    one = ej.run_batch(cases, "arc", t_final=0.01, chunk_size=4, devices=jax.local_devices()[:1], **tight)
+    both = ej.run_batch(cases, "pid", t_final=0.01, chunk_size=4, **tight)
+    one = ej.run_batch(cases, "pid", t_final=0.01, chunk_size=4, devices=jax.local_devices()[:1], **tight)
     diff = max(float(np.max(np.abs(np.asarray(getattr(both.metrics, f)) - np.asarray(getattr(one.metrics, f)))
                             / np.abs(np.asarray(getattr(one.metrics, f))))) for f in ("rms_e", "max_u", "final_e"))
     out["adaptive"] = {"diff": diff, "status_equal": bool(np.array_equal(both.metrics.status, one.metrics.status))}
     tc = ej.tuning_cases(jax.random.key(6), 4)
-    grads = [ej.loss_program(tc, "arc", "forward", t_final=0.01, devices=d, **tight)
+    grads = [ej.loss_program(tc, "pid", "forward", t_final=0.01, devices=d, **tight)
              for d in (jax.local_devices(), jax.local_devices()[:1])]
     (v2, g2, _), (v1, g1, _) = (p(p.flat0, tc) for p in grads)
     out["forward"] = {"mesh": int(grads[0].mesh.size), "value": abs(float(v2) - float(v1)) / abs(float(v1)),
