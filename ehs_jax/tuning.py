@@ -129,12 +129,13 @@ class GainSpace:
 def gain_space(controller: str = "arc", *, params=None, freeze=(), scales: dict | None = None) -> GainSpace:
     """The tuning space of the ARC family ("arc") or of the PID baseline ("pid").
 
-    params: the gains to tune (default: ARC's kp, kI, k2-k4, w2-w4, eps2-eps4
-      and gamma; PID's kp, ki, kd, kff); ``filter_pole`` and the practical
-      robust gains k2s-k4s may be added for ARC.
-    freeze: names removed from ``params``.
-    scales: {name: scale} overriding the default scale (the magnitude around
-      which a gain is tuned).
+    Args:
+      params: the gains to tune (default: ARC's kp, kI, k2-k4, w2-w4, eps2-eps4
+        and gamma; PID's kp, ki, kd, kff); ``filter_pole`` and the practical
+        robust gains k2s-k4s may be added for ARC.
+      freeze: names removed from ``params``.
+      scales: {name: scale} overriding the default scale (the magnitude around
+        which a gain is tuned).
     """
     kind = "pid" if controller == "pid" else "arc"
     table, default = (PID_TUNABLE, PID_DEFAULT) if kind == "pid" else (ARC_TUNABLE, ARC_DEFAULT)
@@ -626,8 +627,7 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
     Args:
       cases: a batch (only its size and structure are used; call the
         program on any batch like it).
-      controller, gains, setup, scenario, space, loss, t_final, solver,
-        rtol, atol, dt, max_steps, t_settle, u_limit: as in :func:`tune`
+      controller, gains, setup, scenario, space, loss, t_final, solver, rtol, atol, dt, max_steps, t_settle, u_limit: as in :func:`tune`
         (gains: the base gains, the fields outside the space; default the setup's).
       mode: "primal" (the loss only), "forward" (one jvp per parameter) or
         "reverse" (checkpointed reverse mode, memory bounded in the horizon).
