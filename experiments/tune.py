@@ -28,7 +28,7 @@ screen also watches the actuator's force headroom, max |P_L| / P_s above
 the law's inversion of it asks for ever more current, and the loop
 stiffens (measured with the earlier tuned gains on the fixed-step engine: filter
 pole 40 diverges on 8 of 8192 plants, all heavy with d_n < -7.9 m/s^2,
-pole 20 on none; README).
+pole 20 on none; docs/history.md).
 
 ARC starts from the design notes' balanced gains and PID from ej.PIDGains();
 both are tuned with the same loss, optimizer, training batches and number of
