@@ -81,7 +81,20 @@ def _search_groups(controllers) -> list[list[str]]:
     return [g for g in (family, ["pid"] if "pid" in controllers else []) if g]
 
 
-def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 16) -> dict:
+def _at_reference(cases, idx, controller, setup, scenario, t_final, t_settle, block: int = 16):
+    """The metrics of cases[idx] re-run under the tight reference, (len(idx),) leaves."""
+    # padded to whole blocks (repeats of the cases): one compiled shape for any count
+    padded = np.resize(idx, -(-idx.size // block) * block)
+    again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
+                         t_settle=t_settle, chunk_size=block, **REFERENCE)
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[:idx.size], again.metrics)
+
+
+def _has(status: np.ndarray, flag: ej.Status) -> np.ndarray:
+    return (status & int(flag)) != 0
+
+
+def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
     """Re-run a controller's failed cases under the tight reference: integrator artefact or instability.
 
     A case that used up its step budget at the force limit is not re-run: |P_L| at the stall
@@ -90,24 +103,19 @@ def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle
     """
     status = np.asarray(res.metrics.status)
     failed = np.asarray(res.metrics.failed)
-    stuck_at_limit = (((status & int(ej.Status.MAX_STEPS)) != 0) & ((status & int(ej.Status.FORCE_LIMITED)) != 0)
-                      & ((status & int(ej.Status.DIVERGED)) == 0))
+    stuck_at_limit = (_has(status, ej.Status.MAX_STEPS) & _has(status, ej.Status.FORCE_LIMITED)
+                      & ~np.asarray(res.metrics.diverged))
     idx = np.flatnonzero(failed & ~stuck_at_limit)
     out = {"n": int(failed.sum()), "rechecked": int(idx.size), "force_limited_max_steps": int(stuck_at_limit.sum()),
            "reference": REFERENCE, "still_unstable": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
-    if idx.size == 0:
-        return out
-    # padded to whole blocks (repeats of the cases): one compiled shape for any count
-    padded = np.resize(idx, -(-idx.size // block) * block)
-    again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
-                         t_settle=t_settle, chunk_size=block, **REFERENCE)
-    out["still_unstable"] = int(np.sum(again.unstable[:idx.size]))
-    out["max_steps_at_reference"] = int(np.sum((np.asarray(again.metrics.status[:idx.size])
-                                                & int(ej.Status.MAX_STEPS)) != 0))
+    if idx.size:
+        again = _at_reference(cases, idx, controller, setup, scenario, t_final, t_settle)
+        out["still_unstable"] = int(np.sum(again.diverged))
+        out["max_steps_at_reference"] = int(np.sum(_has(again.status, ej.Status.MAX_STEPS)))
     return out
 
 
-def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle, block: int = 16) -> dict:
+def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
     """Theorem 1 A over a study: V4 <= bound (54) on every case where its assumptions hold.
 
     The matched scenario samples theta in Omega_theta, |d~| <= delta_d (friction gap included) and
@@ -121,17 +129,13 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle,
     clean = status == 0
     over = np.flatnonzero(clean & (ratio > 1.0))
     out = {"n_clean": int(clean.sum()), "worst_clean_ratio": float(ratio[clean].max()) if clean.any() else None,
-           "excluded": {"force_limited": int(np.sum((status & int(ej.Status.FORCE_LIMITED)) != 0)),
+           "excluded": {"force_limited": int(np.sum(_has(status, ej.Status.FORCE_LIMITED))),
                         "failed": int(np.sum(np.asarray(res.metrics.failed)))},
            "n_over": int(over.size), "over_cases": over.tolist(), "reference": REFERENCE, "still_violated": 0}
     if over.size:
-        padded = np.resize(over, -(-over.size // block) * block)
-        again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
-                             t_settle=t_settle, chunk_size=block, **REFERENCE)
-        r_ref = np.asarray(again.metrics.max_V4_ratio[:over.size])
-        ok_ref = np.asarray(again.metrics.status[:over.size]) == 0
-        out["ratio_at_reference"] = r_ref.tolist()
-        out["still_violated"] = int(np.sum(ok_ref & (r_ref > 1.0)))
+        again = _at_reference(cases, over, controller, setup, scenario, t_final, t_settle)
+        out["ratio_at_reference"] = again.max_V4_ratio.tolist()
+        out["still_violated"] = int(np.sum((again.status == 0) & (again.max_V4_ratio > 1.0)))
     return out
 
 
