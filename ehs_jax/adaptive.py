@@ -298,7 +298,6 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     st, dyn = loop.st, loop.dyn
     flat0 = flatten_state(s0)
     n, dtype, nx = flat0.shape[0], flat0.dtype, s0.x.shape[0]
-    t_final = jnp.asarray(st.t_final, dtype)
 
     def vf(t, y, args):
         return _closed_loop(st, t, y, args)[0]
@@ -323,8 +322,10 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     ts = jnp.asarray(save_ts, dtype) if keep else None
     # the current's peaks are refined (the valve's limit is checked against them)
     solver = _Monitored(num.solver(), monitor, refine=1)
-    sol = dfx.diffeqsolve(dfx.ODETerm(vf), solver, jnp.zeros((), dtype),
-                          t_final, num.dt0, y0, args=dyn, saveat=dfx.SaveAt(ts=ts, t1=True, solver_state=True),
+    # static limits: diffrax checks them at trace time, so a run that saves no points has no
+    # host callback and JAX's persistent cache (use_compilation_cache) can store it
+    sol = dfx.diffeqsolve(dfx.ODETerm(vf), solver, 0.0, float(st.t_final), num.dt0, y0, args=dyn,
+                          saveat=dfx.SaveAt(ts=ts, t1=True, solver_state=True),
                           stepsize_controller=_controller(num, loop, atol, n), adjoint=num.adjoint_object(),
                           event=dfx.Event(diverging), max_steps=num.max_steps, throw=False)
     # the end of the last accepted step, also where the run stopped early (diffrax leaves a
@@ -378,7 +379,11 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     failed_bits = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
 
     def plant_solve(t0, x0, u):
-        def vf(t, y, args):
+        # the interval is solved on local time s = t - t0 in [0, Ts]: with static limits
+        # diffrax checks them at trace time, so the program has no host callback and
+        # JAX's persistent cache (use_compilation_cache) can store it
+        def vf(s, y, args):
+            t = t0 + s
             x = y[:nx]
             physical = loop.to_physical(x)
             e = physical[0] - loop.ref(t)[0]
@@ -386,13 +391,14 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late * e ** 2,
                                                                          _at_force_limit(loop, physical)])])
 
-        def monitor(t, y, f):
+        def monitor(s, y, f):
+            t = t0 + s
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
             values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
             return values, _Maxima(t >= dyn.t_settle, on, on, on)
 
-        return dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(solver, monitor), t0, t0 + Ts, dt0,
+        return dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(solver, monitor), 0.0, Ts, dt0,
                                jnp.concatenate([x0, jnp.zeros(2, dtype)]),
                                saveat=dfx.SaveAt(t1=True, solver_state=True),
                                stepsize_controller=_controller(num, loop, atol, nx), adjoint=adjoint,

@@ -59,9 +59,14 @@ def use_compilation_cache(path=None, min_compile_time_s: float = 1.0) -> str:
     Tracing still runs, so the cache saves XLA's share of a cold compile
     only (experiments/benchmark.py measures the cold and the cached compile).
     Entries are keyed by the program and the JAX/XLA version, so a stale one
-    is never reused.  ``path`` defaults to ``$EHS_JAX_CACHE`` or
-    ``~/.cache/ehs_jax/xla``; only programs that took at least
-    ``min_compile_time_s`` to compile are stored.  Returns the directory.
+    is never reused.  JAX never stores a program that holds a host callback:
+    batch, tuning and worst-case programs hold none, but a run that saves
+    trajectory points (``save_dt`` / ``ts``) does, from diffrax's check of
+    the save times, unless ``EQX_ON_ERROR=nan`` is set before ``import
+    ehs_jax`` (this package validates the save times before tracing).
+    ``path`` defaults to ``$EHS_JAX_CACHE`` or ``~/.cache/ehs_jax/xla``;
+    only programs that took at least ``min_compile_time_s`` to compile are
+    stored.  Returns the directory.
     The cache is trusted code: do not point it at a directory others can write.
     """
     import jax

@@ -250,15 +250,33 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     assert result["forward"]["mesh"] == 2 and result["forward"]["value"] <= 1e-7 and result["forward"]["grad"] <= 1e-6, result
 
 
-def test_compilation_cache_stores_compiled_programs(tmp_path):
-    code = ("import ehs_jax as ej, jax, jax.numpy as jnp, os, sys; "
-            "path = ej.use_compilation_cache(sys.argv[1], min_compile_time_s=0.0); "
-            "jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.ones(3)).block_until_ready(); "
-            "print(len(os.listdir(path)))")
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache")], capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert int(out.stdout.strip().splitlines()[-1]) >= 1
+_CACHED_RUN = """
+import sys, jax, ehs_jax as ej
+ej.enable_x64()
+ej.use_compilation_cache(sys.argv[1], min_compile_time_s=0.0)
+events = {"/jax/compilation_cache/compile_requests_use_cache": 0, "/jax/compilation_cache/cache_hits": 0}
+jax.monitoring.register_event_listener(lambda name, **kw: events.__setitem__(name, events[name] + 1)
+                                       if name in events else None)
+cases = ej.sample_cases(jax.random.key(0), 4)
+for scenario in (ej.MATCHED, ej.REALISTIC):   # continuous control, and sampled data (ZOH)
+    jax.block_until_ready(ej.run_batch(cases, "pid", scenario=scenario, t_final=0.01).metrics.rms_e)
+print(events["/jax/compilation_cache/compile_requests_use_cache"], events["/jax/compilation_cache/cache_hits"])
+"""
+
+
+def test_a_rerun_loads_every_compiled_program_from_the_cache(tmp_path):
+    # A program that embeds a host callback (diffrax checks traced integration limits
+    # with one) is compiled on every run and never stored: the re-run would show a miss.
+    def run():
+        out = subprocess.run([sys.executable, "-c", _CACHED_RUN, str(tmp_path / "cache")], capture_output=True,
+                             text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return [int(v) for v in out.stdout.strip().splitlines()[-1].split()]
+
+    requests, hits = run()
+    assert hits < requests            # an empty cache: programs compiled and stored
+    requests, hits = run()
+    assert requests > 0 and hits == requests, (requests, hits)
 
 
 # ---------------------------------------------------------------- worst case
