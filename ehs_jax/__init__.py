@@ -24,12 +24,14 @@ from .plant import FRICTION_MODELS, friction, load_flow, load_flow_gain, plant_r
 from .precision import enable_x64, x64_enabled
 from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
-from .simulate import CONTROLLERS, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, resolve_controller, simulate
+from .controller import (ARC_TUNABLE, CONTROLLERS, PID_TUNABLE, ARCLaw, Controller, LawOutput, PIDLaw,
+                         resolve_controller)
+from .simulate import CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, simulate
 from .solvers import ADJOINTS, DEFAULT_ATOL, DEFAULT_DT0, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, SOLVERS, Adaptive, FixedStep, resolve_solver
 from .adaptive import STATE_SCALES
 from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
 from .plots import plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
-from .tuning import (ARC_TUNABLE, GRADIENT_MODES, REVERSE_FROM_CASES, BackOff, LossProgram, loss_program, back_off, select_validated, PID_TUNABLE, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
+from .tuning import (GRADIENT_MODES, REVERSE_FROM_CASES, BackOff, LossProgram, loss_program, back_off, select_validated, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
                      gains_to_dict, heldout_summary, load_gains, save_gains, tune, tuning_cases)
 from .fastmath import sincos
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
@@ -57,8 +59,8 @@ __all__ = [
     "enable_x64", "x64_enabled",
     "smooth_projection",
     "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",
-    "CONTROLLERS", "ClosedLoopODE", "LoopState", "Solution", "Status", "closed_loop_ode", "resolve_controller",
-    "simulate",
+    "Controller", "LawOutput", "ARCLaw", "PIDLaw", "CONTROLLERS", "resolve_controller",
+    "ClosedLoopODE", "LoopState", "Solution", "Status", "closed_loop_ode", "simulate",
     "ARC_TUNABLE", "GRADIENT_MODES", "REVERSE_FROM_CASES", "BackOff", "LossProgram", "loss_program", "back_off", "select_validated", "PID_TUNABLE", "TUNING", "GainSpace", "PeakScreen", "TuneLoss", "TuneResult", "gain_space", "gains_from_dict",
     "gains_to_dict", "heldout_summary", "load_gains", "save_gains", "tune", "tuning_cases",
     "filter_coefficients", "initial_planning_error", "reference_with_filter",

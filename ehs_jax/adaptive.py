@@ -250,7 +250,7 @@ def _metrics(loop, q, maxima: _Maxima, final_e, t_end, status, n_steps, n_reject
     dyn, tiny = loop.dyn, jnp.finfo(t_end.dtype).tiny
     late = jnp.maximum(t_end - dyn.t_settle, tiny)
     span = jnp.maximum(t_end, tiny)
-    ratio = jnp.full_like(maxima.max_ratio, jnp.nan) if loop.st.law == "pid" else maxima.max_ratio
+    ratio = maxima.max_ratio if loop.st.law.has_lyapunov else jnp.full_like(maxima.max_ratio, jnp.nan)
     return CaseMetrics(rms_e=_safe_sqrt(q[_E2] / late), max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u,
                        rms_u=_safe_sqrt(q[_U2] / span), sat_frac=q[_SAT] / span,
                        u_excess=_safe_sqrt(q[_EXCESS2] / span), max_V4_ratio=ratio,
@@ -287,7 +287,7 @@ def _closed_loop(st, t, y, dyn):
     nx = dyn.x0.shape[0]
     ds, rec = loop.rhs(t, unflatten_state(y, nx))
     late = (t >= dyn.t_settle).astype(y.dtype)
-    V4 = jnp.zeros_like(rec.u) if st.law == "pid" else rec.V4
+    V4 = loop.V4(rec.V4)
     u2, excess2, sat, abs_u = _u_channels(loop, rec.u)
     q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, _at_force_limit(loop, rec.x)])
     return jnp.concatenate([flatten_state(ds), q]), rec
@@ -415,7 +415,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         y_end = sol.ys[-1]
         s_new = s._replace(x=y_end[:nx], xi=s.xi + Ts * (meas[0] - r[0]), theta_hat=s.theta_hat + Ts * thd,
                            ed=loop.transition @ s.ed)
-        V4 = jnp.zeros((), dtype) if st.law == "pid" else rec.V4
+        V4 = loop.V4(rec.V4)
         u2, excess2, sat, abs_u = _u_channels(loop, u)
         interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts, y_end[nx + 1]])
         at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),

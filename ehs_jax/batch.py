@@ -202,10 +202,9 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
         raise ValueError(f"scenario must be an ehs_jax.Scenario, got {type(scenario).__name__}")
     n = case_count(cases)
     setup = default_benchmark() if setup is None else setup
-    law = resolve_controller(controller)
-    pid = law == "pid"
+    law, _ = resolve_controller(controller)
     if gains is None:
-        gains = setup.pid_gains if pid else setup.gains
+        gains = law.default_gains(setup)
     t_final = setup.t_final if t_final is None else t_final
     dt = fixed_step_dt(solver, dt, setup.dt)
     c0 = cases.case(0)
@@ -219,10 +218,10 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     if "noise_std" in opts:
         opts["noise_key"] = c0.noise_key
     keep = () if save_every is None and save_dt is None else _trajectory_fields(fields)
-    st, init, dyn = _prepare(c0.plant, setup.model, gains, None if pid else setup.bounds, setup.ref,
+    st, init, dyn = _prepare(c0.plant, setup.model, gains, setup.bounds if law.uses_bounds else None, setup.ref,
                              t_final=t_final, theta_hat0=c0.theta_hat0, solver=solver, rtol=rtol, atol=atol, dt=dt,
                              max_steps=max_steps, adjoint=adjoint, disturbance=c0.disturbance, x0=c0.x0,
-                             controller=law, init_trajectory=init_trajectory, save_every=save_every,
+                             controller=controller, init_trajectory=init_trajectory, save_every=save_every,
                              save_dt=save_dt, divergence_threshold=divergence_threshold, beta_drift=c0.beta_drift,
                              t_settle=t_settle, u_limit=u_limit, check_dt=check_dt,
                              stages="scan" if stages == "auto" else stages, **opts)
@@ -270,10 +269,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
 
     Args:
       cases: :class:`~ehs_jax.Cases` (from :func:`~ehs_jax.sample_cases`).
-      controller: "arc", "drc", "ac", "nominal", "arc-practical", "pid" or an
-        :class:`~ehs_jax.ARCConfig`.
-      gains: :class:`~ehs_jax.ARCGains` / :class:`~ehs_jax.PIDGains`; default
-        those of ``setup``.
+      controller: "arc", "drc", "ac", "nominal", "arc-practical", "pid", an
+        :class:`~ehs_jax.ARCConfig` or a :class:`~ehs_jax.Controller`.
+      gains: the controller's gains (:class:`~ehs_jax.ARCGains` / :class:`~ehs_jax.PIDGains`);
+        default the controller's ``default_gains(setup)``.
       setup: the shared model, bounds, reference and horizon
         (:class:`~ehs_jax.Benchmark`; default :func:`~ehs_jax.default_benchmark`).
         Its plant, disturbance and theta_hat0 are replaced by each case's.

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from .disturbances import SinusoidalDisturbance
 from .params import ARCGains, Bounds, PIDGains, PlantParams, replace, theta_from_plant
 from .references import Sinusoid, sinusoid
+from .controller import resolve_controller
 from .simulate import Solution, simulate
 from .solvers import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SOLVER, fixed_step_dt
 
@@ -77,9 +78,9 @@ def compare_controllers(bench: Benchmark | None = None, controllers=BENCHMARK_CO
     out = {}
     names = controllers if progress is None else progress(controllers)
     for name in names:
-        pid = name == "pid"
-        sol = simulate(bench.plant, bench.model, bench.pid_gains if pid else bench.gains,
-                       None if pid else bench.bounds, bench.ref, t_final=t_final, theta_hat0=bench.theta_hat0,
+        law, _ = resolve_controller(name)
+        sol = simulate(bench.plant, bench.model, law.default_gains(bench), bench.bounds if law.uses_bounds else None,
+                       bench.ref, t_final=t_final, theta_hat0=bench.theta_hat0,
                        solver=solver, rtol=rtol, atol=atol, dt=dt, disturbance=bench.disturbance, controller=name,
                        plant_friction=plant_friction, t_settle=t_settle, save_dt=save_dt)
         sol = jax.block_until_ready(sol)

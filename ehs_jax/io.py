@@ -50,9 +50,10 @@ def save_figure_atomic(fig, path: Path, **kwargs) -> None:
 
 
 def params_to_dict(params) -> dict:
-    """{field: float, or a list for an array field} of a parameter dataclass (JSON-ready)."""
+    """{field: float, or a list for an array field} of a parameter dataclass or NamedTuple (JSON-ready)."""
+    names = [f.name for f in dataclasses.fields(params)] if dataclasses.is_dataclass(params) else params._fields
     out = {}
-    for f in dataclasses.fields(params):
-        value = np.asarray(getattr(params, f.name), dtype=float)
-        out[f.name] = value.tolist() if value.ndim else float(value)
+    for name in names:
+        value = np.asarray(getattr(params, name), dtype=float)
+        out[name] = value.tolist() if value.ndim else float(value)
     return out

@@ -15,11 +15,11 @@ import jax
 import jax.numpy as jnp
 
 from . import _tree
-from .arc import _MIN_DROP_FRACTION, ARCConfig, arc_control
+from .arc import _MIN_DROP_FRACTION, ARCConfig
+from .controller import Controller
 from .cylinder import CylinderParams, chamber_pressures, chamber_volumes, load_pressure, plant_rhs_two_chamber
 from .integrators import rk4_step
 from .params import ARCGains, Bounds, PIDGains, PlantParams
-from .pid import pid_control
 from .plant import load_flow, load_flow_gain, plant_rhs, plant_rhs_full
 from .solvers import Adaptive, FixedStep
 from .trajectory import filter_derivative, filter_matrix, initial_planning_error, reference_with_filter
@@ -66,7 +66,7 @@ def state_size(valve: str, plant: str) -> int:
 
 @dataclass(frozen=True)
 class _Static:
-    law: str              # "arc" | "pid"
+    law: Controller       # the control law (ehs_jax.controller)
     valve: str            # "reduced" | "full"
     plant_friction: str   # ehs_jax.plant.FRICTION_MODELS
     solver: Adaptive | FixedStep  # the integration engine (ehs_jax.solvers)
@@ -98,9 +98,9 @@ class _Static:
 class _Dyn(NamedTuple):
     plant: PlantParams
     model: PlantParams
-    gains: ARCGains | PIDGains
-    bounds: Bounds | None
-    config: ARCConfig | None
+    gains: ARCGains | PIDGains  # the law's gains pytree (law.gains_type)
+    bounds: Bounds | None       # None unless law.uses_bounds
+    config: ARCConfig | None    # the law's traced variant (the ARC family's weights), or None
     ref: list
     dist: list | None
     theta_hat0: Array
@@ -135,24 +135,26 @@ class _Loop(NamedTuple):
 
     def r(self, t, ed):
         ref_t = self.ref(t)
-        if self.st.law == "pid":
+        if not self.st.law.filters_reference:
             return ref_t
         return reference_with_filter(ref_t, ed, self.dyn.gains.filter_pole)
 
     def ed_dot(self, ed):
-        if self.st.law == "pid":
+        if not self.st.law.filters_reference:
             return jnp.zeros_like(ed)
         return filter_derivative(ed, self.dyn.gains.filter_pole)
 
     def theorem_bound(self, t):
-        """Theorem 1 A's bound (48) on V4(t) for this run (NaN for PID)."""
-        if self.st.law == "pid":
-            return jnp.full_like(t, jnp.nan)
-        return self.dyn.gains.theorem_bound(t, self.V4_0)
+        """Theorem 1 A's bound (48) on V4(t) for this run (NaN for a law without a Lyapunov function)."""
+        return self.st.law.theorem_bound(self.dyn.gains, t, self.V4_0)
+
+    def V4(self, V4):
+        """V4 where the law defines it, else 0: what the V4 quadrature integrates."""
+        return V4 if self.st.law.has_lyapunov else jnp.zeros_like(V4)
 
     def bound_ratio(self, t, V4):
-        """V4 / bound (48); 0 where the bound is 0 (t = 0 with V4(0) = 0) and for PID."""
-        if self.st.law == "pid":
+        """V4 / bound (48); 0 where the bound is 0 (t = 0 with V4(0) = 0) and without a Lyapunov function."""
+        if not self.st.law.has_lyapunov:
             return jnp.zeros_like(V4)
         bound = self.theorem_bound(t)
         positive = bound > 0
@@ -167,17 +169,10 @@ class _Loop(NamedTuple):
     def control(self, meas, xi, theta_hat, r):
         """(u applied, theta_hat_dot, (V4, z, u_a, u_s))."""
         d = self.dyn
-        if self.st.law == "pid":
-            u = pid_control(meas, xi, r, d.gains)
-            nan = jnp.full_like(u, jnp.nan)
-            out = (jnp.zeros_like(theta_hat), (nan, jnp.stack([nan, nan, nan]), nan, nan))
-        else:
-            u, thd, diag = arc_control(meas, xi, theta_hat, r, d.model, d.gains, d.bounds, d.config,
-                                       self.st.partials)
-            out = (thd, (diag["V4"], jnp.stack([diag["z2"], diag["z3"], diag["z4"]]), diag["u_a"], diag["u_s"]))
-        if self.st.saturate:
-            u = jnp.clip(u, -d.u_max, d.u_max)
-        return (u,) + out
+        out = self.st.law.control(meas, xi, theta_hat, r, model=d.model, gains=d.gains, bounds=d.bounds,
+                                  variant=d.config, partials=self.st.partials)
+        u = jnp.clip(out.u, -d.u_max, d.u_max) if self.st.saturate else out.u
+        return u, out.theta_hat_dot, (out.V4, out.z, out.u_a, out.u_s)
 
     @property
     def _xv(self) -> int:
@@ -311,7 +306,7 @@ def _make_loop(st: _Static, dyn: _Dyn) -> _Loop:
     ref = _tree.combine(dyn.ref, st.ref)
     dist = None if st.dist is None else _tree.combine(dyn.dist, st.dist)
     loop = _Loop(st, dyn, ref, dist, jnp.eye(4, dtype=dyn.x0.dtype), jnp.zeros((), dyn.x0.dtype))
-    if st.law != "pid" and loop.sampled:  # loop-invariant: computed once here, not per control update
+    if st.law.filters_reference and loop.sampled:  # loop-invariant: computed once here, not per control update
         loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(dyn.gains.filter_pole) * loop.control_dt))
     return loop
 
@@ -334,13 +329,13 @@ def _bind(st: _Static, dyn: _Dyn, init_trajectory: bool) -> tuple[_Loop, LoopSta
     """The closed loop for one configuration, and its initial state."""
     loop = _make_loop(st, dyn)
     x0 = dyn.x0
-    if st.law != "pid" and init_trajectory:
+    if st.law.filters_reference and init_trajectory:
         ed0 = initial_planning_error(loop.measured(x0), dyn.theta_hat0, loop.ref(jnp.zeros((), x0.dtype)), dyn.model,
                                      dyn.bounds)
     else:
         ed0 = jnp.zeros(4, x0.dtype)
     s0 = LoopState(loop.from_physical(x0), jnp.zeros((), x0.dtype), dyn.theta_hat0, ed0)
-    if st.law == "pid":
+    if not st.law.has_lyapunov:
         loop = loop._replace(V4_0=jnp.full((), jnp.nan, x0.dtype))
     elif not init_trajectory:
         # (48) starts from V4(0) of the true (noise-free) initial state.  With trajectory

@@ -27,7 +27,8 @@ from jax.flatten_util import ravel_pytree
 from . import _tree
 from ._validation import concrete
 from .adaptive import run_adaptive
-from .arc import AC, ARC, ARC_PRACTICAL, DRC, NOMINAL, ARCConfig
+from .arc import ARCConfig
+from .controller import Controller, resolve_controller
 from .integrators import rk4_stability
 from .params import ARCGains, Bounds, PIDGains, PlantParams
 from .plant import FRICTION_MODELS, PRESSURE_LIMIT_FRACTION
@@ -37,16 +38,10 @@ from .loop import LoopState, _bind, _Dyn, _finite, _Loop, _Record, _Static, phys
 from .solution import CaseMetrics, Solution, Status, diverged, failed
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, resolve_solver
 
-__all__ = ["Status", "Solution", "CaseMetrics", "LoopState", "simulate", "CONTROLLERS", "resolve_controller",
-           "ClosedLoopODE", "closed_loop_ode", "diverged", "failed"]
+__all__ = ["Status", "Solution", "CaseMetrics", "LoopState", "simulate", "ClosedLoopODE", "closed_loop_ode", "diverged",
+           "failed"]
 
 Array = Any
-
-CONTROLLERS: dict[str, ARCConfig | str] = {
-    "arc": ARC, "drc": DRC, "ac": AC, "nominal": NOMINAL, "arc-practical": ARC_PRACTICAL, "pid": "pid",
-}
-"""Named controllers: the ARC family as configurations of one law, plus the PID baseline."""
-
 
 class _Acc(NamedTuple):
     """Running sums and maxima behind :class:`CaseMetrics`."""
@@ -79,8 +74,8 @@ def _accumulate(acc: _Acc, rec: "_Record", t: Array, loop: _Loop) -> _Acc:
                 acc.n_force + (force >= PRESSURE_LIMIT_FRACTION).astype(abs_e.dtype), abs_e)
 
 
-def _metrics(acc: _Acc, status: Array, law: str, t_end: Array, n_steps: Array, V4_0: Array) -> CaseMetrics:
-    ratio = jnp.full_like(acc.max_ratio, jnp.nan) if law == "pid" else acc.max_ratio
+def _metrics(acc: _Acc, status: Array, law: Controller, t_end: Array, n_steps: Array, V4_0: Array) -> CaseMetrics:
+    ratio = acc.max_ratio if law.has_lyapunov else jnp.full_like(acc.max_ratio, jnp.nan)
     return CaseMetrics(rms_e=_safe_sqrt(acc.sum_e2 / jnp.maximum(acc.n_late, 1.0)), max_e=acc.max_e,
                        final_e=acc.last_e, max_u=acc.max_u, rms_u=_safe_sqrt(acc.sum_u2 / acc.n_all),
                        sat_frac=acc.n_sat / acc.n_all, u_excess=_safe_sqrt(acc.sum_excess2 / acc.n_all),
@@ -181,7 +176,7 @@ def _solution(st: _Static, dyn: _Dyn, metrics: CaseMetrics, kept: dict) -> Solut
         t = jnp.arange(n_save + 1, dtype=dyn.x0.dtype) * (st.save_every * st.dt * max(st.n_sub, 1))
     # per case: V4_0 is (n,) when the metrics of a batch arrive here unmapped (run_batch)
     V4_0 = metrics.V4_0 if jnp.ndim(metrics.V4_0) == 0 else metrics.V4_0[:, None]
-    bound = jnp.full_like(t, jnp.nan) if st.law == "pid" else dyn.gains.theorem_bound(t, V4_0)
+    bound = st.law.theorem_bound(dyn.gains, t, V4_0)
     fields = {f: kept.get(f) for f in _Record._fields}
     return Solution(t=t, V4_bound=bound, status=metrics.status, metrics=metrics, **fields)
 
@@ -192,15 +187,6 @@ def _simulate(st: _Static, init_trajectory: bool, dyn: _Dyn) -> Solution:
 
 
 _simulate_jit = jax.jit(_simulate, static_argnums=(0, 1))
-
-
-def resolve_controller(controller) -> ARCConfig | str:
-    """Map a controller name or an :class:`ARCConfig` to the simulator's law."""
-    if isinstance(controller, ARCConfig):
-        return controller
-    if isinstance(controller, str) and controller.lower() in CONTROLLERS:
-        return CONTROLLERS[controller.lower()]
-    raise ValueError(f"controller must be an ARCConfig or one of {sorted(CONTROLLERS)}, got {controller!r}")
 
 
 def _steps(name: str, total: float, dt: float) -> int:
@@ -256,7 +242,7 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
              max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
              disturbance: Callable | None = None, x0: Array | None = None,
-             controller: str | ARCConfig = "arc", valve: str = "reduced",
+             controller: str | ARCConfig | Controller = "arc", valve: str = "reduced",
              cylinder: CylinderParams | None = None,
              plant_friction: str = "stribeck", u_max: Array | None = None,
              control_dt: float | None = None, noise_std: Array | None = None,
@@ -267,15 +253,11 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              u_limit: Array | None = None, check_dt: bool = True, stages: str = "scan"):
     """Validate the inputs of :func:`simulate`; return (static config, init flag, traced inputs)."""
     warn_if_not_x64()
-    law = resolve_controller(controller)
-    is_pid = law == "pid"
-    if is_pid and not isinstance(g, PIDGains):
-        raise ValueError("controller 'pid' needs PIDGains as g")
-    if not is_pid:
-        if not isinstance(g, ARCGains):
-            raise ValueError(f"controller {controller!r} needs ARCGains as g, got {type(g).__name__}")
-        if not isinstance(b, Bounds):
-            raise ValueError("the ARC family needs Bounds as b")
+    law, variant = resolve_controller(controller)
+    if not isinstance(g, law.gains_type):
+        raise ValueError(f"controller {controller!r} needs {law.gains_type.__name__} as g, got {type(g).__name__}")
+    if law.uses_bounds and not isinstance(b, Bounds):
+        raise ValueError(f"controller {controller!r} needs Bounds as b, got {type(b).__name__}")
     if not isinstance(plant, PlantParams) or not isinstance(model, PlantParams):
         raise ValueError("plant and model must be PlantParams")
     if valve not in ("reduced", "full"):
@@ -343,11 +325,11 @@ def _prepare(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
     t_settle = 0.5 * t_final if t_settle is None else t_settle
     if u_limit is None:
         u_limit = np.inf if u_max is None else u_max
-    st = _Static("pid" if is_pid else "arc", valve, plant_friction, numerics, t_final, step, n_control, n_sub,
+    st = _Static(law, valve, plant_friction, numerics, t_final, step, n_control, n_sub,
                  save_every, u_max is not None, noisy, ref_static, dist_static, drift=beta_drift is not None,
                  keep=_Record._fields, save_ts=save_ts, plant=plant_kind)
     x0 = physical_x0(x0, st, plant, cylinder)
-    dyn = _Dyn(plant, model, g, None if is_pid else b, None if is_pid else law, ref_dyn, dist_dyn,
+    dyn = _Dyn(plant, model, g, b if law.uses_bounds else None, variant, ref_dyn, dist_dyn,
                theta_hat0, x0, None if u_max is None else jnp.asarray(u_max, dtype),
                noise_std if noisy else None, noise_key if noisy else None,
                jnp.asarray(divergence_threshold, dtype),
@@ -396,7 +378,7 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
              rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
              max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "reverse",
              disturbance: Callable | None = None, x0: Array | None = None,
-             controller: str | ARCConfig = "arc", valve: str = "reduced", cylinder: CylinderParams | None = None,
+             controller: str | ARCConfig | Controller = "arc", valve: str = "reduced", cylinder: CylinderParams | None = None,
              plant_friction: str = "stribeck", u_max: Array | None = None, control_dt: float | None = None, noise_std: Array | None = None,
              noise_key: Array | None = None, init_trajectory: bool = True, save_every: int | None = None,
              save_dt: float | None = None, ts: Array | None = None, divergence_threshold: Array = 1.0,
@@ -406,8 +388,9 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
 
     Args:
       plant: the true plant.  model: the controller's nominal plant.
-      g: :class:`ARCGains` for the ARC family, :class:`PIDGains` for "pid".
-      b: uncertainty :class:`Bounds` (unused by PID; may be None there).
+      g: the controller's gains (its ``gains_type``): :class:`ARCGains` for the ARC family,
+        :class:`PIDGains` for "pid".
+      b: uncertainty :class:`Bounds` (read by the ARC family; may be None for a law without them).
       ref: reference, a callable pytree t -> (5,) (see :mod:`ehs_jax.references`).
       t_final: horizon [s], a concrete number.
       theta_hat0: (3,) initial estimates of (1/m, d_n, 4 beta_e/Vt).
@@ -437,7 +420,8 @@ def simulate(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: 
         x_v'' start at 0 and the chamber pressures at the valve's null
         (:func:`ehs_jax.chamber_pressures`).
       controller: "arc" (default), "drc", "ac", "nominal", "arc-practical",
-        "pid", or an :class:`ARCConfig`.
+        "pid", an :class:`ARCConfig` (a variant of the ARC law), or a
+        :class:`~ehs_jax.Controller`.
       valve: "reduced" (first-order valve (5), the design model) or "full"
         (third-order valve (4) as unmodeled dynamics).
       cylinder: None for the paper's load-pressure model (6); a
@@ -501,7 +485,7 @@ class ClosedLoopODE(NamedTuple):
 
 def closed_loop_ode(plant: PlantParams, model: PlantParams, g: ARCGains | PIDGains, b: Bounds | None,
                     ref: Callable, *, theta_hat0: Array, disturbance: Callable | None = None,
-                    x0: Array | None = None, controller: str | ARCConfig = "arc", valve: str = "reduced",
+                    x0: Array | None = None, controller: str | ARCConfig | Controller = "arc", valve: str = "reduced",
                     cylinder: CylinderParams | None = None, plant_friction: str = "stribeck", u_max: Array | None = None, init_trajectory: bool = True,
                     beta_drift: Array | None = None) -> ClosedLoopODE:
     """The same closed loop that :func:`simulate` integrates, with continuous-time control.

@@ -41,6 +41,7 @@ from .cases import Cases, case_count, sample_cases
 from .devices import case_sharding, fetch, per_device, place, replicate
 from .distributed import is_main
 from .io import atomic_path, params_to_dict, write_json_atomic
+from .controller import Controller, resolve_controller
 from .params import ARCGains, PIDGains
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from .loop import _with_fields
@@ -48,22 +49,10 @@ from .solution import CaseMetrics
 
 __all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "REVERSE_FROM_CASES", "LossProgram",
            "loss_program", "BackOff", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult", "tune", "tuning_cases", "TUNING",
-           "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary",
-           "ARC_TUNABLE", "PID_TUNABLE"]
+           "gains_to_dict", "gains_from_dict", "save_gains", "load_gains", "heldout_summary"]
 
 Array = Any
 
-# (scale, log-parameterized?) per field; the scales are the design notes' balanced gains.
-ARC_TUNABLE = {
-    "kp": (20.0, True), "kI": (100.0, False), "k2": (50.0, True), "k3": (50.0, True), "k4": (50.0, True),
-    "w2": (1.0, True), "w3": (1e-16, True), "w4": (1e6, True),
-    "eps2": (10.0, True), "eps3": (1e17, True), "eps4": (1e-5, True), "gamma": ((1e-4, 1e2, 1e22), True),
-    # optional: not tuned unless named in gain_space(params=...)
-    "filter_pole": (40.0, True), "k2s": (50.0, True), "k3s": (50.0, True), "k4s": (50.0, True),
-}
-ARC_DEFAULT = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma")
-PID_TUNABLE = {"kp": (0.15, True), "ki": (1.0, True), "kd": (1e-3, False), "kff": (PIDGains().kff, True)}
-PID_DEFAULT = ("kp", "ki", "kd", "kff")
 
 TUNING = Scenario("tuning")
 """The tuning benchmark's loop: reduced valve, Coulomb friction in the true
@@ -88,12 +77,12 @@ def tuning_cases(key: Array, n: int, *, amplitude: float = 1.4, band=(2.0, 20.0)
 class GainSpace:
     """Which gains are tuned and how; static (hashable) configuration.
 
-    kind: "arc" (:class:`ARCGains`) or "pid" (:class:`PIDGains`).
+    law: the :class:`~ehs_jax.Controller` whose gains these are (its ``gains_type``).
     specs: ((name, scale, log), ...): gain = scale * exp(p) when log, else
       scale * p with p >= 0.  Gains not named are frozen at their base values.
     """
 
-    kind: str
+    law: Controller
     specs: tuple
 
     @property
@@ -126,29 +115,31 @@ class GainSpace:
         return {name: (p[name] if log else jnp.maximum(p[name], 0.0)) for name, _, log in self.specs}
 
 
-def gain_space(controller: str = "arc", *, params=None, freeze=(), scales: dict | None = None) -> GainSpace:
-    """The tuning space of the ARC family ("arc") or of the PID baseline ("pid").
+def gain_space(controller="arc", *, params=None, freeze=(), scales: dict | None = None) -> GainSpace:
+    """The tuning space of a controller (name, :class:`~ehs_jax.ARCConfig` or :class:`~ehs_jax.Controller`),
+    from its ``tunable`` table.
 
     Args:
-      params: the gains to tune (default: ARC's kp, kI, k2-k4, w2-w4, eps2-eps4
-        and gamma; PID's kp, ki, kd, kff); ``filter_pole`` and the practical
-        robust gains k2s-k4s may be added for ARC.
+      params: the gains to tune (default the controller's ``default_tuned``:
+        ARC's kp, kI, k2-k4, w2-w4, eps2-eps4 and gamma; PID's kp, ki, kd,
+        kff); ``filter_pole`` and the practical robust gains k2s-k4s may be
+        added for ARC.
       freeze: names removed from ``params``.
       scales: {name: scale} overriding the default scale (the magnitude around
         which a gain is tuned).
     """
-    kind = "pid" if controller == "pid" else "arc"
-    table, default = (PID_TUNABLE, PID_DEFAULT) if kind == "pid" else (ARC_TUNABLE, ARC_DEFAULT)
+    law, _ = resolve_controller(controller)
+    table, default = law.tunable, law.default_tuned
     names = tuple(default if params is None else params)
     for name in (*names, *freeze, *(scales or {})):
         if name not in table:
-            raise ValueError(f"{name!r} is not a tunable {kind.upper()} gain; choose from {sorted(table)}")
+            raise ValueError(f"{name!r} is not a tunable {law.name.upper()} gain; choose from {sorted(table)}")
     names = tuple(n for n in names if n not in set(freeze))
     if not names:
         raise ValueError("nothing to tune: every parameter is frozen")
     scales = scales or {}
     specs = tuple((n, _hashable(scales.get(n, table[n][0])), table[n][1]) for n in names)
-    return GainSpace(kind, specs)
+    return GainSpace(law, specs)
 
 
 def _hashable(scale):
@@ -202,7 +193,8 @@ class TuneLoss(NamedTuple):
     pressure: float = 0.0
     pressure_limit: float = 0.9
 
-    def validate(self, kind: str) -> None:
+    def validate(self, controller="arc") -> None:
+        """Raise ValueError for a bad option, or a term the controller (name or object) does not define."""
         if self.reduction not in ("mean", "cvar", "max"):
             raise ValueError(f"TuneLoss.reduction must be 'mean', 'cvar' or 'max', got {self.reduction!r}")
         if not 0 <= self.alpha < 1:
@@ -214,8 +206,10 @@ class TuneLoss(NamedTuple):
         for name in ("e_scale", "diverged_rms"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TuneLoss.{name} must be > 0, got {getattr(self, name)!r}")
-        if self.bound and kind == "pid":
-            raise ValueError("TuneLoss.bound applies to the ARC family only (PID has no Theorem 1 bound)")
+        law, _ = resolve_controller(controller)
+        if self.bound and not law.has_lyapunov:
+            raise ValueError(f"TuneLoss.bound applies to laws with Theorem 1's bound (the ARC family); "
+                             f"{law.name!r} has none")
 
     def reduce(self, rms_e: Array) -> Array:
         """R(rms_e) over the case axis."""
@@ -282,8 +276,8 @@ class PeakScreen(NamedTuple):
     weight: float = 100.0
     pressure_limit: float | None = 0.9
 
-    def validate(self, kind: str = "arc") -> None:
-        """Raise ValueError for a bad option (kind, the controller's: any; the screen's terms fit both)."""
+    def validate(self) -> None:
+        """Raise ValueError for a bad option (the screen's terms fit every controller)."""
         for name in ("cases", "top_k"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -373,7 +367,7 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str
 
     if unstable not in ("none", "start"):
         raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
-    controller = "pid" if result.space.kind == "pid" else "arc"
+    controller = result.controller
     tried = []
 
     def evaluate(gains, **label):
@@ -471,6 +465,7 @@ class TuneResult(NamedTuple):
     wall_s: float
     space: GainSpace
     trials: np.ndarray | None = None  # (n_steps, n_params) flat trial point of each step
+    controller: Any = "arc"  # what was tuned (name, ARCConfig or Controller): what validation runs
 
     def gains_at(self, step: int):
         """The gains of step ``step``'s trial point (accepted or not)."""
@@ -616,7 +611,7 @@ class LossProgram(NamedTuple):
         return _screen(self.st, self.init, self.space, mesh, dyn, base, flat, cases)
 
 
-def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *, gains=None,
+def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains=None,
                  setup: Benchmark | None = None, scenario: Scenario = TUNING, space: GainSpace | None = None,
                  loss: TuneLoss = TuneLoss(), t_final: float | None = None, solver=DEFAULT_SOLVER,
                  rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
@@ -642,10 +637,11 @@ def loss_program(cases: Cases, controller: str = "arc", mode: str = "reverse", *
         raise ValueError(f"mode must be one of {GRADIENT_MODES}, got {mode!r}")
     setup = default_benchmark() if setup is None else setup
     space = gain_space(controller) if space is None else space
-    if (space.kind == "pid") != (controller == "pid"):
-        raise ValueError(f"space is for {space.kind!r} gains but controller is {controller!r}")
-    loss.validate(space.kind)
-    base = gains if gains is not None else (setup.pid_gains if space.kind == "pid" else setup.gains)
+    law, _ = resolve_controller(controller)
+    if space.law != law:
+        raise ValueError(f"space is for {space.law.name!r} gains but controller is {controller!r}")
+    loss.validate(law)
+    base = gains if gains is not None else law.default_gains(setup)
     space.check(base)
     # sparse partials (prepare_batch's default) in both modes: reverse mode through them is
     # also cheaper than through the dense ones (docs/history.md)
@@ -732,7 +728,7 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
         raise ValueError(f"gradient must be 'auto', 'forward' or 'reverse', got {gradient!r}")
 
 
-def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | None = None,
+def tune(key: Array, controller="arc", *, gains=None, setup: Benchmark | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
@@ -748,9 +744,10 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
       key: PRNG key of the training stream; step s trains on
         ``sampler(fold_in(key, s), batch_size)``.  Validate on cases drawn from
         a different key.
-      controller: "arc" (or another name of the ARC family, e.g. "drc") or "pid".
-      gains: starting gains (default the setup's: the design notes' balanced
-        ARC gains, or :class:`PIDGains`).
+      controller: "arc" (or another name of the ARC family, e.g. "drc"), "pid", an
+        :class:`~ehs_jax.ARCConfig` or a :class:`~ehs_jax.Controller`.
+      gains: starting gains (default the controller's ``default_gains(setup)``:
+        the design notes' balanced ARC gains, or :class:`PIDGains`).
       setup, scenario, t_final, t_settle: the simulated loop, as in
         :func:`~ehs_jax.run_batch` (default the tuning benchmark: 2 s,
         errors after 1 s, :data:`TUNING`).
@@ -861,7 +858,7 @@ def tune(key: Array, controller: str = "arc", *, gains=None, setup: Benchmark | 
                       accepted=np.asarray(log["accepted"], dtype=bool),
                       n_rejected=int(np.sum(~np.asarray(log["accepted"], dtype=bool))),
                       grad_norm=as_array(log["grad_norm"]), step_scale=as_array(log["step_scale"]),
-                      gradient=value_and_grad.mode, wall_s=wall, space=space,
+                      gradient=value_and_grad.mode, wall_s=wall, space=space, controller=controller,
                       trials=np.asarray(log["trials"], dtype=float) if log.get("trials") else None)
 
 

@@ -33,7 +33,7 @@ from .devices import case_sharding, fetch, per_device, place, replicate
 from .disturbances import MultisineDisturbance
 from .params import theta_from_plant
 from .arc import ARCConfig
-from .simulate import resolve_controller
+from .controller import Controller, resolve_controller
 from .solution import diverged, failed
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 
@@ -134,7 +134,7 @@ def _rms(st, init, dyn, box, setup, q_one):
 
 
 def _with_config(dyn, config):
-    return dyn if config is None else dyn._replace(config=config)  # None: PID, no config
+    return dyn if config is None else dyn._replace(config=config)  # None: a law without variants
 
 
 def _over_starts(one, mesh, dyn, configs, box, setup, q):
@@ -198,22 +198,28 @@ def _lanes(n: int, shared: tuple, devices) -> tuple:
     return sharding.mesh, lambda q: place(q, sharding), replicate(shared, sharding.mesh)
 
 
-def _family(controllers) -> tuple[list, Any]:
-    """(names, stacked ARCConfig or None for PID) of the controllers searched together."""
-    single = isinstance(controllers, (str, ARCConfig))
-    items = [controllers] if single else list(controllers)
+def _single(controllers) -> bool:
+    return isinstance(controllers, (str, ARCConfig, Controller))
+
+
+def _family(controllers) -> tuple[list, Any, Any]:
+    """(names, the controller to prepare the batch with, stacked variants or None) of the controllers
+    searched together: variants of one law on a leading axis, or one controller alone."""
+    items = [controllers] if _single(controllers) else list(controllers)
     if not items:
         raise ValueError("controller: give at least one controller")
-    laws = [resolve_controller(c) for c in items]
+    resolved = [resolve_controller(c) for c in items]
     names = [c if isinstance(c, str) else repr(c) for c in items]
-    if any(law == "pid" for law in laws):
-        if len(laws) > 1:
-            raise ValueError("PID has its own loop structure: search it alone, not with the ARC family")
-        return names, None
+    if len(items) == 1 and resolved[0][1] is None:
+        return names, items[0], None
+    if any(variant is None for _, variant in resolved) or len({law for law, _ in resolved}) > 1:
+        raise ValueError(f"controllers searched together must be variants of one law (the ARC family), got {names}; "
+                         "search a law without variants (PID) alone")
     if len(set(names)) != len(names):
         raise ValueError(f"controllers searched together must differ, got {names}")
-    configs = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x, jnp.result_type(float)) for x in a]), *laws)
-    return names, configs
+    configs = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x, jnp.result_type(float)) for x in a]),
+                                     *(variant for _, variant in resolved))
+    return names, resolved[0][0], configs
 
 
 def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
@@ -249,14 +255,14 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     for name, value in (("n_starts", n_starts), ("n_iters", n_iters)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
-    names, configs = _family(controller)
+    names, prepared, configs = _family(controller)
     n_c = len(names)
     setup = default_benchmark() if setup is None else setup
     box = _default_box(setup) if box is None else box
     k_start, k_random = jax.random.split(key)
     dtype = jnp.result_type(float)
     q0 = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
-    st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), names[0] if configs is None else "arc",
+    st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), prepared,
                                   gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
     q = jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH))
@@ -295,7 +301,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     hist, stat, pts = np.stack(history, axis=1), np.stack(statuses, axis=1), np.stack(points, axis=1)
     results = {name: _result(hist[c], stat[c], pts[c], random_rms[c], random_status[c], box, n_random,
                              search_s, random_s) for c, name in enumerate(names)}
-    return results if not isinstance(controller, (str, ARCConfig)) else results[names[0]]
+    return results[names[0]] if _single(controller) else results
 
 
 def _result(hist, stat, pts, random_rms, random_status, box, n_random, search_s, random_s) -> WorstCase:

@@ -334,7 +334,7 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     assert np.all(np.asarray(SETUP.bounds.contains(w.theta))) and 0 <= w.amplitude <= box.amplitude
     assert w.ratio == pytest.approx(w.rms_e / w.random_worst)
     json.dumps(w.as_dict(), allow_nan=False)
-    with pytest.raises(ValueError, match="PID has its own loop"):
+    with pytest.raises(ValueError, match="variants of one law"):
         ej.worst_case_search(key, ["arc", "pid"], t_final=T_FINAL)
 
 
