@@ -191,8 +191,10 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                   partials: str = "sparse", stages: str = "scan"):
     """Validate a batch run and return (static config, init flag, shared traced inputs).
 
-    The expensive part of :func:`run_batch` is ``_batch_jit(st, init, mesh, dyn, cases)``;
-    tuning and worst-case search call it (or its gradient) directly.  ``stages``
+    The three are :class:`ehs_jax.internal.Static`, a bool and
+    :class:`ehs_jax.internal.Traced`.  The expensive part of :func:`run_batch`
+    is ``ehs_jax.internal.batch_program(st, init, mesh, dyn, cases)``; tuning
+    and worst-case search call it (or its gradient) directly.  ``stages``
     as in :func:`run_batch` ("auto" decides on this batch's case-steps);
     ``adjoint`` as in :func:`~ehs_jax.simulate` (default "forward": plain
     runs and ``jvp``; tuning's reverse mode passes "reverse").  With

@@ -53,9 +53,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ehs_jax import batch  # noqa: E402
+import ehs_jax.internal as eji  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
-from ehs_jax.loop import _bind, _with_fields  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import peers  # noqa: E402
@@ -131,7 +130,7 @@ def _cost(fn, *args) -> dict:
 
 def _case_loop(st, init: bool, dyn, case):
     """(closed loop, initial state) of one case, as the batch binds it: what the flop counts differentiate."""
-    return _bind(st, batch._case_dyn(st, dyn, case), init)
+    return eji.bind_case(st, init, dyn, case)
 
 
 def flop_count(n: int = 64) -> dict:
@@ -146,7 +145,7 @@ def flop_count(n: int = 64) -> dict:
     let XLA fold some of the law away.
     """
     cases = ej.sample_cases(jax.random.key(0), n)
-    st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=0.01)
+    st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=0.01)
     bound = lambda case: _case_loop(st, init, dyn, case)  # noqa: E731
     s0 = jax.vmap(lambda case: bound(case)[1])(cases)
 
@@ -190,7 +189,7 @@ def gradient_flop_count(n: int = 64) -> dict:
              for name in space.names}
 
     def bound(tuned, case):
-        return _case_loop(st, init, dyn._replace(gains=_with_fields(base, **tuned)), case)
+        return _case_loop(st, init, dyn._replace(gains=eji.with_fields(base, **tuned)), case)
 
     s0 = jax.vmap(lambda f, c: bound(f, c)[1])(flats, cases)
     step = jax.vmap(lambda f, s, c: bound(f, c)[0].step(s, 3)[0])
@@ -263,8 +262,8 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     cases = _sharded(ej.sample_cases(jax.random.key(0), n_cases), n_cases)
     out = []
     for steps in step_counts:
-        st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
-        compiled = batch._batch_jit.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile()
+        st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
+        compiled = eji.batch_program.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile()
         out.append({"cases": n_cases, "steps": steps, **_memory(compiled)})
     return out
 

@@ -43,7 +43,7 @@ ej.enable_x64()
 import jax  # noqa: E402
 from jax.profiler import ProfileData  # noqa: E402
 
-from ehs_jax import batch  # noqa: E402
+import ehs_jax.internal as eji  # noqa: E402
 from ehs_jax.io import write_json_atomic  # noqa: E402
 
 _PACKAGE = str(Path(ej.__file__).resolve().parent)
@@ -128,8 +128,8 @@ def _program(name: str, n_cases: int, steps: int, stages: str):
     t_final = steps * 2e-5
     if name == "forward":
         cases = jax.device_put(ej.sample_cases(jax.random.key(0), n_cases), ej.case_sharding(n_cases))
-        st, init, dyn = batch.prepare_batch(cases, "arc", solver="rk4", t_final=t_final, stages=stages)
-        return batch._batch_jit.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile(), (dyn, cases)
+        st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=t_final, stages=stages)
+        return eji.batch_program.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile(), (dyn, cases)
     cases = jax.device_put(ej.tuning_cases(jax.random.key(1), n_cases), ej.case_sharding(n_cases))
     program = ej.loss_program(cases, "arc", name.split("-")[1], solver="rk4", t_final=t_final, stages=stages)
     # the compiled program takes the traced arguments only: the loop inputs, the base gains, flat, cases

@@ -6,7 +6,7 @@ from pathlib import Path
 import ehs_jax as ej
 
 ROOT = Path(__file__).resolve().parents[1]
-SEMI_PUBLIC = {"io"}  # modules documented for the experiments, not re-exported by ehs_jax
+SEMI_PUBLIC = {"io", "internal"}  # modules documented for the experiments, not re-exported by ehs_jax
 
 
 def test_every_public_name_is_in_the_api_reference_and_nothing_else():

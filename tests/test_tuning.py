@@ -7,11 +7,13 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from jax.flatten_util import ravel_pytree
 
 import ehs_jax as ej
 from ehs_jax import tuning
+from ehs_jax.tuning import _train
 
 # 2 cases x 0.02 s keep compile and run short; the loss is then a transient's,
 # which is all a derivative check needs.
@@ -184,11 +186,11 @@ def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
     # the evaluation's tolerance and _tune_step's decision alone, on a stub gradient that reports one diverged case
     space = ej.gain_space("arc", params=("kp", "k2"))
     flat, unravel = ravel_pytree(space.encode(gains))
-    opt = tuning.optax.sgd(0.1)
+    opt = optax.sgd(0.1)
     stub = lambda trial, cases: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1))  # noqa: E731
-    state = tuning._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
+    state = _train._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
-    strict, tolerant = (tuning._tune_step(state, tuning._evaluator(stub, None, lambda key, n: jnp.zeros(n),
+    strict, tolerant = (_train._tune_step(state, _train._evaluator(stub, None, lambda key, n: jnp.zeros(n),
                                                                    jax.random.key(0), 2, m, flat, 0.03),
                                           opt, space, unravel, 6) for m in (0, 1))
     assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
@@ -235,7 +237,7 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
         main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
         parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
         sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
-        return tuning._evaluator(main, parts, sampler, jax.random.key(0), 2, 0, start, 0.03)(trial, 0)
+        return _train._evaluator(main, parts, sampler, jax.random.key(0), 2, 0, start, 0.03)(trial, 0)
 
     value, grad, terms, ok = evaluate([0])
     # the two largest peaks among the stable cases 1-3 are cases 1 and 3

@@ -1,0 +1,113 @@
+"""Validation of tuned gains on held-out cases: back-off toward the start, and the best validated step."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..batch import summarize
+from ..cases import Cases
+from ..solution import CaseMetrics
+from ._train import TuneResult
+
+__all__ = ["heldout_summary", "BackOff", "back_off", "select_validated"]
+
+
+def heldout_summary(metrics: CaseMetrics) -> dict:
+    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / stall pressure, CaseMetrics) over the cases
+    that reached t_final (None if none); n_unstable (DIVERGED), n_max_steps (stopped by the integrator's
+    step budget), n_failed (every case that did not reach t_final), n."""
+    s = summarize(metrics)
+    return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
+            "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_unstable": s["unstable"],
+            "n_max_steps": s["max_steps"], "n_failed": int(np.sum(np.asarray(metrics.failed))), "n": s["n"]}
+
+
+class BackOff(NamedTuple):
+    """Result of :func:`back_off` / :func:`select_validated`: the gains chosen and what each candidate gave.
+
+    fraction: of the tuned step (back_off), or None.  step: the training step
+    whose trial point was chosen (select_validated), or None.
+    """
+
+    gains: Any
+    fraction: float | None
+    tried: list  # [{fraction or step, **heldout_summary}]
+    step: int | None = None
+
+
+def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str, run_batch_kw: dict):
+    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
+    from .batch import run_batch
+
+    if unstable not in ("none", "start"):
+        raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
+    controller = result.controller
+    tried = []
+
+    def evaluate(gains, **label):
+        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run_batch_kw)
+        tried.append({**label, **heldout_summary(res.metrics)})
+        return tried[-1]
+
+    allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if unstable == "start" else 0
+
+    def holds(summary):
+        return summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
+
+    return evaluate, holds, tried
+
+
+def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
+             u_limit: float = 0.03, unstable: str = "none", **run_batch_kw) -> BackOff:
+    """Step back from the tuned point toward the start until a validation batch holds.
+
+    A finite training batch cannot reveal the rare case that the tuned gains
+    make too stiff for dt.  For each fraction s (largest first) this runs
+    ``cases`` (a validation batch disjoint from any held-out one) with the
+    gains at p0 + s (p - p0) in the tuning space and returns the first with no
+    DIVERGED case and max |u| <= u_limit.  ``fraction`` is None (and ``gains``
+    the starting gains) if none qualifies.  ``unstable="start"`` tolerates as
+    many DIVERGED validation cases as the starting gains have (a baseline
+    that already fails on some plants), evaluated first and listed in
+    ``tried`` as fraction 0.  Keywords go to :func:`~ehs_jax.run_batch`
+    (scenario, t_final, dt, ...).
+    """
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
+    space, base = result.space, result.initial_gains
+    p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
+    for s in fractions:
+        gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
+        if holds(evaluate(gains, fraction=float(s))):
+            return BackOff(gains, float(s), tried)
+    return BackOff(base, None, tried)
+
+
+def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float = 0.03,
+                     unstable: str = "none", **run_batch_kw) -> BackOff:
+    """Among the run's best trial points, the one a validation batch rates best.
+
+    Fresh batches make the training loss noisy, and the peak-current terms
+    make the last iterate wander, so the last point is not always the best
+    one visited.  This validates the final accepted point and the
+    ``n_best`` accepted trial points of lowest training loss on ``cases``
+    (a batch disjoint from the held-out one) and returns the one of lowest
+    mean rms_e among those that hold (as in :func:`back_off`); ``gains`` is
+    None if none holds.  ``tried`` lists each with its ``step``.
+    """
+    if not isinstance(n_best, int) or n_best < 1:
+        raise ValueError(f"n_best must be a positive int, got {n_best!r}")
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
+    accepted = np.flatnonzero(result.accepted)
+    order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
+    steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
+    best, best_step, best_rms = None, None, np.inf
+    for i in steps:
+        gains = result.gains_at(i)
+        summary = evaluate(gains, step=i)
+        if holds(summary) and summary["mean_rms_e"] is not None and summary["mean_rms_e"] < best_rms:
+            best, best_step, best_rms = gains, i, summary["mean_rms_e"]
+    return BackOff(best, None, tried, best_step)
