@@ -19,9 +19,10 @@ Array = Any
 
 
 TUNING = Scenario("tuning")
-"""The tuning benchmark's loop: reduced valve, Coulomb friction in the true
-plant, continuous control and no clipping, so that |u| <= u_max is a property
-of the gains (penalized in the loss, checked on held-out cases), not of a clip."""
+"""The tuning benchmark's loop: :data:`~ehs_jax.MATCHED`'s settings under the
+name "tuning" (reduced valve, Stribeck friction in the true plant, continuous
+control, no clipping, so that |u| <= u_max is a property of the gains,
+penalized in the loss and checked on held-out cases, not of a clip)."""
 
 
 def tuning_cases(key: Array, n: int, *, amplitude: float = 1.4, band=(2.0, 20.0), **kw) -> Cases:
