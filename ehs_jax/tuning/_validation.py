@@ -8,9 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..batch import summarize
+from ..batch import MATCHED, Scenario, run_batch, summarize
+from ..benchmark import Benchmark
 from ..cases import Cases
 from ..solution import CaseMetrics
+from ..solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from ._train import TuneResult
 
 __all__ = ["heldout_summary", "BackOff", "back_off", "select_validated"]
@@ -39,17 +41,30 @@ class BackOff(NamedTuple):
     step: int | None = None
 
 
-def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str, run_batch_kw: dict):
-    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
-    from .batch import run_batch
+class _Run(NamedTuple):
+    """How a validation batch is run: :func:`~ehs_jax.run_batch`'s options."""
 
+    setup: Benchmark | None
+    scenario: Scenario
+    t_final: float | None
+    t_settle: float | None
+    solver: Any
+    rtol: float
+    atol: float
+    dt: float | None
+    max_steps: int
+    progress: bool
+
+
+def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str, run: _Run):
+    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
     if unstable not in ("none", "start"):
         raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
     controller = result.controller
     tried = []
 
     def evaluate(gains, **label):
-        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run_batch_kw)
+        res = run_batch(cases, controller, gains=gains, u_limit=u_limit, **run._asdict())
         tried.append({**label, **heldout_summary(res.metrics)})
         return tried[-1]
 
@@ -62,7 +77,10 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
-             u_limit: float = 0.03, unstable: str = "none", **run_batch_kw) -> BackOff:
+             u_limit: float = 0.03, unstable: str = "none", setup: Benchmark | None = None,
+             scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
+             solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+             max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> BackOff:
     """Step back from the tuned point toward the start until a validation batch holds.
 
     A finite training batch cannot reveal the rare case that the tuned gains
@@ -73,10 +91,11 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     the starting gains) if none qualifies.  ``unstable="start"`` tolerates as
     many DIVERGED validation cases as the starting gains have (a baseline
     that already fails on some plants), evaluated first and listed in
-    ``tried`` as fraction 0.  Keywords go to :func:`~ehs_jax.run_batch`
-    (scenario, t_final, dt, ...).
+    ``tried`` as fraction 0.  setup, scenario, t_final, t_settle, the numerics
+    and progress: how the batch runs, as in :func:`~ehs_jax.run_batch`.
     """
-    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
+    run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run)
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
     for s in fractions:
@@ -87,7 +106,10 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
 
 
 def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float = 0.03,
-                     unstable: str = "none", **run_batch_kw) -> BackOff:
+                     unstable: str = "none", setup: Benchmark | None = None, scenario: Scenario = MATCHED,
+                     t_final: float | None = None, t_settle: float | None = None, solver=DEFAULT_SOLVER,
+                     rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
+                     max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> BackOff:
     """Among the run's best trial points, the one a validation batch rates best.
 
     Fresh batches make the training loss noisy, and the peak-current terms
@@ -96,11 +118,13 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
     ``n_best`` accepted trial points of lowest training loss on ``cases``
     (a batch disjoint from the held-out one) and returns the one of lowest
     mean rms_e among those that hold (as in :func:`back_off`); ``gains`` is
-    None if none holds.  ``tried`` lists each with its ``step``.
+    None if none holds.  ``tried`` lists each with its ``step``.  The batch
+    runs as in :func:`back_off`.
     """
     if not isinstance(n_best, int) or n_best < 1:
         raise ValueError(f"n_best must be a positive int, got {n_best!r}")
-    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run_batch_kw)
+    run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
+    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run)
     accepted = np.flatnonzero(result.accepted)
     order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
     steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
