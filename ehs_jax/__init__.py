@@ -26,7 +26,7 @@ from .projection import smooth_projection
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
 from .controller import (ARC_TUNABLE, CONTROLLERS, PID_TUNABLE, ARCLaw, Controller, LawOutput, PIDLaw,
                          resolve_controller)
-from .simulate import CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, simulate
+from .simulation import CaseMetrics, ClosedLoopODE, LoopState, Solution, Status, closed_loop_ode, simulate
 from .solvers import ADJOINTS, DEFAULT_ATOL, DEFAULT_DT0, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, SOLVERS, Adaptive, FixedStep, resolve_solver
 from .adaptive import STATE_SCALES
 from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search

@@ -35,7 +35,7 @@ from .devices import fetch, place, per_device
 from .grouping import Pilot
 from .cylinder import CylinderParams, check_cylinder
 from .loop import PLANTS, _Dyn, _Record, _Static, physical_x0
-from .simulate import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
+from .simulation import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
 from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep, fixed_step_dt
 
 __all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS"]

@@ -11,7 +11,7 @@ from .disturbances import SinusoidalDisturbance
 from .params import ARCGains, Bounds, PIDGains, PlantParams, replace, theta_from_plant
 from .references import Sinusoid, sinusoid
 from .controller import resolve_controller
-from .simulate import Solution, simulate
+from .simulation import Solution, simulate
 from .solvers import DEFAULT_ATOL, DEFAULT_RTOL, DEFAULT_SOLVER, fixed_step_dt
 
 __all__ = ["Benchmark", "default_benchmark", "benchmark_metrics", "compare_controllers", "BENCHMARK_CONTROLLERS"]
