@@ -31,7 +31,7 @@ from .solvers import ADJOINTS, DEFAULT_ATOL, DEFAULT_DT0, DEFAULT_MAX_STEPS, DEF
 from .adaptive import STATE_SCALES
 from .worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
 from .plots import plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
-from .tuning import (GRADIENT_MODES, REVERSE_FROM_CASES, BackOff, LossProgram, loss_program, back_off, select_validated, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
+from .tuning import (GRADIENT_MODES, REVERSE_FROM_CASES, Validation, LossProgram, loss_program, back_off, select_validated, TUNING, GainSpace, PeakScreen, TuneLoss, TuneResult, gain_space, gains_from_dict,
                      gains_to_dict, heldout_summary, load_gains, save_gains, tune, tuning_cases)
 from .fastmath import sincos
 from .trajectory import filter_coefficients, initial_planning_error, reference_with_filter
@@ -61,7 +61,7 @@ __all__ = [
     "FunctionReference", "PointToPoint", "Sinusoid", "from_function", "point_to_point", "sinusoid",
     "Controller", "LawOutput", "ARCLaw", "PIDLaw", "CONTROLLERS", "resolve_controller",
     "ClosedLoopODE", "LoopState", "Solution", "Status", "closed_loop_ode", "simulate",
-    "ARC_TUNABLE", "GRADIENT_MODES", "REVERSE_FROM_CASES", "BackOff", "LossProgram", "loss_program", "back_off", "select_validated", "PID_TUNABLE", "TUNING", "GainSpace", "PeakScreen", "TuneLoss", "TuneResult", "gain_space", "gains_from_dict",
+    "ARC_TUNABLE", "GRADIENT_MODES", "REVERSE_FROM_CASES", "Validation", "LossProgram", "loss_program", "back_off", "select_validated", "PID_TUNABLE", "TUNING", "GainSpace", "PeakScreen", "TuneLoss", "TuneResult", "gain_space", "gains_from_dict",
     "gains_to_dict", "heldout_summary", "load_gains", "save_gains", "tune", "tuning_cases",
     "filter_coefficients", "initial_planning_error", "reference_with_filter",
     "sincos",

@@ -15,7 +15,7 @@ from ..solution import CaseMetrics
 from ..solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from ._train import TuneResult
 
-__all__ = ["heldout_summary", "BackOff", "back_off", "select_validated"]
+__all__ = ["heldout_summary", "Validation", "back_off", "select_validated"]
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
@@ -28,8 +28,8 @@ def heldout_summary(metrics: CaseMetrics) -> dict:
             "n_max_steps": s["max_steps"], "n_failed": int(np.sum(np.asarray(metrics.failed))), "n": s["n"]}
 
 
-class BackOff(NamedTuple):
-    """Result of :func:`back_off` / :func:`select_validated`: the gains chosen and what each candidate gave.
+class Validation(NamedTuple):
+    """The gains a validation batch chose (:func:`back_off`, :func:`select_validated`) and what each candidate gave.
 
     fraction: of the tuned step (back_off), or None.  step: the training step
     whose trial point was chosen (select_validated), or None.
@@ -80,7 +80,7 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
              u_limit: float = 0.03, unstable: str = "none", setup: Benchmark | None = None,
              scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
              solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-             max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> BackOff:
+             max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
     """Step back from the tuned point toward the start until a validation batch holds.
 
     A finite training batch cannot reveal the rare case that the tuned gains
@@ -101,15 +101,15 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     for s in fractions:
         gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
         if holds(evaluate(gains, fraction=float(s))):
-            return BackOff(gains, float(s), tried)
-    return BackOff(base, None, tried)
+            return Validation(gains, float(s), tried)
+    return Validation(base, None, tried)
 
 
 def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float = 0.03,
                      unstable: str = "none", setup: Benchmark | None = None, scenario: Scenario = MATCHED,
                      t_final: float | None = None, t_settle: float | None = None, solver=DEFAULT_SOLVER,
                      rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-                     max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> BackOff:
+                     max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
     """Among the run's best trial points, the one a validation batch rates best.
 
     Fresh batches make the training loss noisy, and the peak-current terms
@@ -134,4 +134,4 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
         summary = evaluate(gains, step=i)
         if holds(summary) and summary["mean_rms_e"] is not None and summary["mean_rms_e"] < best_rms:
             best, best_step, best_rms = gains, i, summary["mean_rms_e"]
-    return BackOff(best, None, tried, best_step)
+    return Validation(best, None, tried, best_step)
