@@ -144,8 +144,8 @@ class PeakScreen(NamedTuple):
     weight: float = 100.0
     pressure_limit: float | None = 0.9
 
-    def validate(self) -> None:
-        """Raise ValueError for a bad option (the screen's terms fit every controller)."""
+    def validate(self, controller="arc") -> None:
+        """Raise ValueError for a bad option (``controller``: any; the screen's terms fit every law)."""
         for name in ("cases", "top_k"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
