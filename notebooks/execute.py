@@ -20,6 +20,13 @@ import nbformat
 HERE = Path(__file__).resolve().parent
 
 
+def strip_stderr(nb) -> None:
+    """Drop the cells' stderr streams (progress bars, warnings): they are the run's, not the results."""
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            cell.outputs = [o for o in cell.outputs if not (o.output_type == "stream" and o.name == "stderr")]
+
+
 def execute(path: Path, small: bool, timeout: int) -> float:
     """Run one notebook top to bottom in a fresh kernel and write it back with its outputs; seconds taken."""
     os.environ["EHS_JAX_NOTEBOOK_SMALL"] = "1" if small else "0"  # the kernel inherits the environment
@@ -27,6 +34,7 @@ def execute(path: Path, small: bool, timeout: int) -> float:
     start = time.perf_counter()
     nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}}).execute()
+    strip_stderr(nb)
     tmp = path.with_suffix(".ipynb.tmp")
     nbformat.write(nb, tmp)
     tmp.replace(path)  # atomically: an interrupted run leaves the committed notebook as it was

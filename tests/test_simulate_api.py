@@ -82,7 +82,8 @@ def test_sampled_data_converges_to_continuous_and_noise_saturation(model, gains,
     plant = ej.replace(model, m=50.0)
     base = _sim(model, gains, bounds, plant=plant, t_final=0.1, save_every=50)
     errs, runs = [], []
-    # (the theory-conformant gains are too stiff for a 2 kHz ZOH loop: docs/results/robustness.md, "Realistic")
+    # (the theory-conformant gains are too stiff for a 2 kHz ZOH loop: docs/history.md, the first version's
+    # robustness study, "Realistic")
     for rate in (5000.0, 25000.0):
         s = _sim(model, gains, bounds, plant=plant, t_final=0.1, control_dt=1.0 / rate, save_every=25 if rate > 5000 else 5)
         assert bool(s.ok)
@@ -108,7 +109,8 @@ def test_full_valve_and_pid(model, gains, bounds):
     assert full.x.shape[1] == 6 and bool(full.ok)
     reduced = _sim(model, gains, bounds, controller="arc-practical", t_final=0.1, save_every=50)
     assert float(jnp.max(jnp.abs(full.e1 - reduced.e1))) < 1e-4
-    # ... while the theory-conformant gains excite them: the loop diverges (docs/results/robustness.md:
+    # ... while the theory-conformant gains excite them: the loop diverges (docs/history.md, the first
+    # version's robustness study:
     # "without the clip ... diverge"), reported as such, never as NaN
     theory = _sim(model, gains, bounds, valve="full", t_final=0.1, save_every=50)
     assert int(theory.status) & int(ej.Status.DIVERGED) and np.all(np.isfinite(np.asarray(theory.x)))
