@@ -35,10 +35,11 @@ with kq = k / sqrt(2), P_s - P_r in place of P_s, and Ctm = C_in + C_ext/2
 
 from __future__ import annotations
 
-from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
 from . import _validation as v
 from .params import PlantParams, _pytree
@@ -47,8 +48,6 @@ from .plant import FrictionModel, load_acceleration, valve_rhs
 __all__ = ["CylinderParams", "plant_rhs_two_chamber", "bulk_modulus", "orifice_flow", "port_flows",
            "chamber_volumes", "load_pressure", "chamber_pressures", "natural_frequency", "check_cylinder",
            "specific_volume"]
-
-Array = Any
 
 @_pytree
 class CylinderParams:
@@ -78,17 +77,17 @@ class CylinderParams:
     30 mA current limit).  docs/two_chamber.md gives the reasons.
     """
 
-    alpha: Array = 1.0
-    V1_0: Array = 1e-4
-    V2_0: Array = 1e-4
-    stroke: Array = 0.1
-    C_in: Array = 4e-12
-    C_ext: Array = 2e-12
-    P_r: Array = 2e5
-    p_atm: Array = 101325.0
-    air_fraction: Array = 0.005
-    dp_laminar: Array = 1e4
-    x_v_max: Array = 1e-3
+    alpha: ArrayLike = 1.0
+    V1_0: ArrayLike = 1e-4
+    V2_0: ArrayLike = 1e-4
+    stroke: ArrayLike = 0.1
+    C_in: ArrayLike = 4e-12
+    C_ext: ArrayLike = 2e-12
+    P_r: ArrayLike = 2e5
+    p_atm: ArrayLike = 101325.0
+    air_fraction: ArrayLike = 0.005
+    dp_laminar: ArrayLike = 1e4
+    x_v_max: ArrayLike = 1e-3
 
     def __post_init__(self):
         for name in ("alpha", "V1_0", "V2_0", "stroke", "p_atm", "dp_laminar", "x_v_max"):
@@ -119,12 +118,12 @@ def check_cylinder(cyl: CylinderParams, p: PlantParams) -> None:
         raise ValueError(f"CylinderParams.P_r = {np.max(Pr):.4g} Pa must be below the supply Ps = {np.min(Ps):.4g} Pa")
 
 
-def chamber_volumes(x_L: Array, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
+def chamber_volumes(x_L: ArrayLike, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
     """(V1, V2) [m^3] at piston position x_L [m]."""
     return cyl.V1_0 + p.A * x_L, cyl.V2_0 - cyl.alpha * p.A * x_L
 
 
-def specific_volume(P: Array, p: PlantParams, cyl: CylinderParams) -> Array:
+def specific_volume(P: ArrayLike, p: PlantParams, cyl: CylinderParams) -> Array:
     """Volume of the oil-air mixture per unit of its volume at p_atm, at absolute pressure P [Pa].
 
     Liquid of constant bulk modulus beta_e, (1 - a) exp(-(P - p_atm)/beta_e),
@@ -135,7 +134,7 @@ def specific_volume(P: Array, p: PlantParams, cyl: CylinderParams) -> Array:
     return (1.0 - a) * jnp.exp(-(P - cyl.p_atm) / p.beta_e) + a * cyl.p_atm / P
 
 
-def bulk_modulus(P: Array, p: PlantParams, cyl: CylinderParams) -> Array:
+def bulk_modulus(P: ArrayLike, p: PlantParams, cyl: CylinderParams) -> Array:
     """Effective bulk modulus [Pa] of the oil-air mixture at absolute pressure P [Pa].
 
     beta = -v / (dv/dP) of :func:`specific_volume`:
@@ -153,7 +152,7 @@ def bulk_modulus(P: Array, p: PlantParams, cyl: CylinderParams) -> Array:
     return p.beta_e * jnp.where(positive, num / jnp.where(positive, den, 1.0), 1.0)
 
 
-def orifice_flow(opening: Array, dp: Array, k: Array, dp_laminar: Array) -> Array:
+def orifice_flow(opening: ArrayLike, dp: ArrayLike, k: ArrayLike, dp_laminar: ArrayLike) -> Array:
     """Flow [m^3/s] through a port of opening [m] under pressure drop dp [Pa], signed like dp.
 
     k opening dp / (dp^2 + p_cr^2)^(1/4): the turbulent k x sgn(dp) sqrt|dp|
@@ -163,7 +162,7 @@ def orifice_flow(opening: Array, dp: Array, k: Array, dp_laminar: Array) -> Arra
     return k * opening * dp / (dp * dp + dp_laminar * dp_laminar) ** 0.25
 
 
-def port_flows(P1: Array, P2: Array, x_v: Array, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
+def port_flows(P1: ArrayLike, P2: ArrayLike, x_v: ArrayLike, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
     """(Q1, Q2) [m^3/s]: the valve's flows into chambers 1 and 2 at spool position x_v [m]."""
     k = np.sqrt(2.0) * p.kq
     x = jnp.clip(x_v, -cyl.x_v_max, cyl.x_v_max)
@@ -174,12 +173,12 @@ def port_flows(P1: Array, P2: Array, x_v: Array, p: PlantParams, cyl: CylinderPa
     return Q1, Q2
 
 
-def load_pressure(P1: Array, P2: Array, cyl: CylinderParams) -> Array:
+def load_pressure(P1: ArrayLike, P2: ArrayLike, cyl: CylinderParams) -> Array:
     """P_L = (A1 P1 - A2 P2 - (A1 - A2) p_atm) / A1 [Pa]: the net hydraulic force over A."""
     return P1 - cyl.alpha * P2 - (1.0 - cyl.alpha) * cyl.p_atm
 
 
-def chamber_pressures(P_L: Array, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
+def chamber_pressures(P_L: ArrayLike, p: PlantParams, cyl: CylinderParams) -> tuple[Array, Array]:
     """(P1, P2) [Pa] of load pressure P_L at the valve's null: the flows of a slowly moving piston balance.
 
     Both ports pass A_i v at the same opening: P2 - P_r = alpha^2 (P_s - P1)
@@ -191,7 +190,7 @@ def chamber_pressures(P_L: Array, p: PlantParams, cyl: CylinderParams) -> tuple[
     return P1, (P1 - net) / a
 
 
-def natural_frequency(x: Array, p: PlantParams, cyl: CylinderParams) -> Array:
+def natural_frequency(x: ArrayLike, p: PlantParams, cyl: CylinderParams) -> Array:
     """Hydraulic natural frequency omega_h [rad/s] at state x (x_L, v, P1, P2, ...), ports shut.
 
     omega_h^2 = (A^2/m) (beta(P1)/V1 + alpha^2 beta(P2)/V2); at the centre of a
@@ -203,7 +202,7 @@ def natural_frequency(x: Array, p: PlantParams, cyl: CylinderParams) -> Array:
     return jnp.sqrt(p.A ** 2 / p.m * stiff)
 
 
-def _chambers(x: Array, p: PlantParams, cyl: CylinderParams, d: Array,
+def _chambers(x: ArrayLike, p: PlantParams, cyl: CylinderParams, d: ArrayLike,
               friction_model: FrictionModel) -> tuple[Array, Array, Array, Array]:
     x_L, vel, P1, P2, x_v = x[0], x[1], x[2], x[3], x[4]
     dv = load_acceleration(p.A * load_pressure(P1, P2, cyl), vel, p, d, friction_model)
@@ -216,7 +215,7 @@ def _chambers(x: Array, p: PlantParams, cyl: CylinderParams, d: Array,
     return vel, dv, _compress(P1, net1, p, cyl) / V1, _compress(P2, net2, p, cyl) / V2
 
 
-def _compress(P: Array, net_flow: Array, p: PlantParams, cyl: CylinderParams) -> Array:
+def _compress(P: ArrayLike, net_flow: ArrayLike, p: PlantParams, cyl: CylinderParams) -> Array:
     """beta(P) net_flow [Pa m^3/s]: a chamber's pressure rise times its volume.
 
     With air, P > 0 along exact solutions; a trial step of a solver can still
@@ -228,7 +227,7 @@ def _compress(P: Array, net_flow: Array, p: PlantParams, cyl: CylinderParams) ->
     return bulk_modulus(jnp.where(back, -P, P), p, cyl) * net_flow
 
 
-def plant_rhs_two_chamber(x: Array, u: Array, p: PlantParams, cyl: CylinderParams, d: Array = 0.0, *,
+def plant_rhs_two_chamber(x: ArrayLike, u: ArrayLike, p: PlantParams, cyl: CylinderParams, d: ArrayLike = 0.0, *,
                           friction_model: FrictionModel = "stribeck") -> Array:
     """Time derivative of the two-chamber plant.
 

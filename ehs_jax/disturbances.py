@@ -8,35 +8,35 @@ d_n and d~ = d - d_n must satisfy |d~| <= delta_d (Assumption 1).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
 
-from .fastmath import sin
+from .numerics._fastmath import sin
 
 __all__ = ["ConstantDisturbance", "SinusoidalDisturbance", "MultisineDisturbance"]
-
-Array = Any
 
 
 class ConstantDisturbance(NamedTuple):
     """d = value [m/s^2]."""
 
-    value: Array = 0.0
+    value: ArrayLike = 0.0
 
-    def __call__(self, t: Array, x: Array) -> Array:
+    def __call__(self, t: ArrayLike, x: ArrayLike) -> Array:
         return self.value + 0.0 * t
 
 
 class SinusoidalDisturbance(NamedTuple):
     """d = offset + amplitude sin(omega t + phase); offset is d_n, |d~| <= |amplitude|."""
 
-    offset: Array = 0.0
-    amplitude: Array = 0.0
-    omega: Array = 7.0
-    phase: Array = 0.0
+    offset: ArrayLike = 0.0
+    amplitude: ArrayLike = 0.0
+    omega: ArrayLike = 7.0
+    phase: ArrayLike = 0.0
 
-    def __call__(self, t: Array, x: Array) -> Array:
+    def __call__(self, t: ArrayLike, x: ArrayLike) -> Array:
         return self.offset + self.amplitude * sin(self.omega * t + self.phase)
 
 
@@ -51,12 +51,12 @@ class MultisineDisturbance(NamedTuple):
     Fields: offset (), amplitude (K,), omega (K,) [rad/s], phase (K,) [rad].
     """
 
-    offset: Array
-    amplitude: Array
-    omega: Array
-    phase: Array
+    offset: ArrayLike
+    amplitude: ArrayLike
+    omega: ArrayLike
+    phase: ArrayLike
 
-    def __call__(self, t: Array, x: Array) -> Array:
+    def __call__(self, t: ArrayLike, x: ArrayLike) -> Array:
         return self.offset + jnp.sum(self.amplitude * sin(self.omega * t + self.phase), axis=-1)
 
     @property

@@ -15,17 +15,21 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
 from . import _validation as v
 
-__all__ = ["PlantParams", "ARCGains", "PIDGains", "Bounds", "theta_from_plant", "default_bounds"]
+__all__ = ["PlantParams", "ARCGains", "PIDGains", "Bounds", "theta_from_plant", "default_bounds", "replace",
+           "VALVE_CURRENT_LIMIT", "plant_with_theta", "with_fields"]
 
-Array = Any
+VALVE_CURRENT_LIMIT = 0.03
+"""The servovalve's rated current [A] (the design notes' u_max): the current a study counts against
+and the realistic scenario's clip."""
 
 
 def _pytree(cls):
@@ -70,24 +74,24 @@ class PlantParams:
     Any field may carry leading batch axes (one value per case).
     """
 
-    m: Array = 40.0
-    A: Array = 2e-4
-    b: Array = 80.0
-    Fc: Array = 10.0
-    v_s: Array = 0.01
-    F_brk: Array = 12.0
-    v_brk: Array = 1e-3
-    Vt: Array = 2e-4
-    beta_e: Array = 2e8
-    Ctm: Array = 5e-12
-    kq: Array = 3.9e-4
-    Ps: Array = 7e6
-    tau: Array = 0.00636
-    K: Array = 0.0324
-    valve_b0: Array = 1.31e8
-    valve_a2: Array = 4092.0
-    valve_a1: Array = 2.62e7
-    valve_a0: Array = 4.03e9
+    m: ArrayLike = 40.0
+    A: ArrayLike = 2e-4
+    b: ArrayLike = 80.0
+    Fc: ArrayLike = 10.0
+    v_s: ArrayLike = 0.01
+    F_brk: ArrayLike = 12.0
+    v_brk: ArrayLike = 1e-3
+    Vt: ArrayLike = 2e-4
+    beta_e: ArrayLike = 2e8
+    Ctm: ArrayLike = 5e-12
+    kq: ArrayLike = 3.9e-4
+    Ps: ArrayLike = 7e6
+    tau: ArrayLike = 0.00636
+    K: ArrayLike = 0.0324
+    valve_b0: ArrayLike = 1.31e8
+    valve_a2: ArrayLike = 4092.0
+    valve_a1: ArrayLike = 2.62e7
+    valve_a0: ArrayLike = 4.03e9
 
     def __post_init__(self):
         for name in ("m", "A", "Vt", "beta_e", "kq", "Ps", "tau", "K", "v_s", "v_brk",
@@ -111,9 +115,19 @@ class PlantParams:
         return 4.0 * self.beta_e / self.Vt
 
 
-def theta_from_plant(p: PlantParams, d_n: Array = 0.0) -> Array:
+def theta_from_plant(p: PlantParams, d_n: ArrayLike = 0.0) -> Array:
     """The paper's parameter vector theta = (1/m, d_n, 4 beta_e / Vt), shape (..., 3)."""
     return jnp.stack(jnp.broadcast_arrays(1.0 / jnp.asarray(p.m), jnp.asarray(d_n), p.theta3), axis=-1)
+
+
+def plant_with_theta(p: PlantParams, theta: ArrayLike) -> PlantParams:
+    """The plant p with the mass and bulk modulus of theta (..., 3): m = 1/theta_1, beta_e = theta_3 Vt / 4.
+
+    The inverse of :func:`theta_from_plant` in (m, beta_e); theta_2 (d_n)
+    belongs to the disturbance.  Not re-validated (theta may be traced).
+    """
+    theta = jnp.asarray(theta)
+    return with_fields(p, m=1.0 / theta[..., 0], beta_e=theta[..., 2] * p.Vt / 4.0)
 
 
 @_pytree
@@ -135,22 +149,22 @@ class ARCGains:
     Defaults are the balanced gains of the design notes.
     """
 
-    kp: Array = 20.0
-    kI: Array = 0.0
-    k2: Array = 50.0
-    k3: Array = 50.0
-    k4: Array = 50.0
-    w2: Array = 1.0
-    w3: Array = 1e-16
-    w4: Array = 1e6
-    eps2: Array = 10.0
-    eps3: Array = 1e17
-    eps4: Array = 1e-5
-    gamma: Array = (1e-4, 1e2, 1e22)
-    k2s: Array = 50.0
-    k3s: Array = 50.0
-    k4s: Array = 50.0
-    filter_pole: Array = 40.0
+    kp: ArrayLike = 20.0
+    kI: ArrayLike = 0.0
+    k2: ArrayLike = 50.0
+    k3: ArrayLike = 50.0
+    k4: ArrayLike = 50.0
+    w2: ArrayLike = 1.0
+    w3: ArrayLike = 1e-16
+    w4: ArrayLike = 1e6
+    eps2: ArrayLike = 10.0
+    eps3: ArrayLike = 1e17
+    eps4: ArrayLike = 1e-5
+    gamma: ArrayLike = (1e-4, 1e2, 1e22)
+    k2s: ArrayLike = 50.0
+    k3s: ArrayLike = 50.0
+    k4s: ArrayLike = 50.0
+    filter_pole: ArrayLike = 40.0
 
     def __post_init__(self):
         if isinstance(self.gamma, (tuple, list)):
@@ -172,7 +186,7 @@ class ARCGains:
         """Ultimate level of Theorem 1: w2 eps2 + w3 eps3 + w4 eps4."""
         return self.w2 * self.eps2 + self.w3 * self.eps3 + self.w4 * self.eps4
 
-    def theorem_bound(self, t: Array, V4_0: Array = 0.0) -> Array:
+    def theorem_bound(self, t: ArrayLike, V4_0: ArrayLike = 0.0) -> Array:
         """Theorem 1 A, eq. (48): V4(t) <= exp(-lambda_V t) V4(0) + eps_V/lambda_V (1 - exp(-lambda_V t)).
 
         V4_0 = V4(0); trajectory initialization makes it 0, which gives (54).
@@ -191,10 +205,10 @@ class PIDGains:
     K kq sqrt(Ps) / A.
     """
 
-    kp: Array = 0.15
-    ki: Array = 1.0
-    kd: Array = 0.0
-    kff: Array = 2e-4 / (0.0324 * 3.9e-4 * float(np.sqrt(7e6)))
+    kp: ArrayLike = 0.15
+    ki: ArrayLike = 1.0
+    kd: ArrayLike = 0.0
+    kff: ArrayLike = 2e-4 / (0.0324 * 3.9e-4 * float(np.sqrt(7e6)))
 
     def __post_init__(self):
         for name in ("kp", "ki", "kd", "kff"):
@@ -222,10 +236,10 @@ class Bounds:
     Defaults: the design notes' uncertainty set, eps_theta = 5% of each range.
     """
 
-    theta_min: Array = field(default_factory=_default_theta_min)
-    theta_max: Array = field(default_factory=_default_theta_max)
-    eps_theta: Array = field(default_factory=lambda: 0.05 * (_default_theta_max() - _default_theta_min()))
-    delta_d: Array = 2.0
+    theta_min: ArrayLike = field(default_factory=_default_theta_min)
+    theta_max: ArrayLike = field(default_factory=_default_theta_max)
+    eps_theta: ArrayLike = field(default_factory=lambda: 0.05 * (_default_theta_max() - _default_theta_min()))
+    delta_d: ArrayLike = 2.0
 
     def __post_init__(self):
         for name in ("theta_min", "theta_max", "eps_theta"):
@@ -251,7 +265,7 @@ class Bounds:
         """theta_iM = theta_imax - theta_imin + eps_theta_i, the bound on |theta~_pi|."""
         return jnp.asarray(self.theta_max) - jnp.asarray(self.theta_min) + jnp.asarray(self.eps_theta)
 
-    def contains(self, theta: Array) -> Array:
+    def contains(self, theta: ArrayLike) -> Array:
         """Whether theta (..., 3) lies in the closed set [theta_min, theta_max]."""
         theta = jnp.asarray(theta)
         return jnp.all((theta >= self.theta_min) & (theta <= self.theta_max), axis=-1)
@@ -265,3 +279,10 @@ def default_bounds() -> Bounds:
 def replace(obj, **changes):
     """``dataclasses.replace`` re-exported for the parameter pytrees."""
     return dataclasses.replace(obj, **changes)
+
+
+def with_fields(obj, **changes):
+    """A copy of a parameter pytree with some leaves replaced, without re-validation (traced values)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(obj)
+    new = [changes.get(path[0].name, leaf) for path, leaf in leaves]
+    return jax.tree_util.tree_unflatten(treedef, new)

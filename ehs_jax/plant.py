@@ -19,17 +19,18 @@ costs one step's accuracy; an adaptive solver would chatter there.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
 from .params import PlantParams
 
 __all__ = ["friction", "load_flow", "load_flow_gain", "plant_rhs", "plant_rhs_full", "FrictionModel",
            "FRICTION_MODELS"]
 
-Array = Any
 FrictionModel = Literal["stribeck", "coulomb", "tanh"]
 FRICTION_MODELS = ("stribeck", "coulomb", "tanh")
 """The friction laws of :func:`friction`; "coulomb" is discontinuous (fixed-step engine only)."""
@@ -37,7 +38,7 @@ FRICTION_MODELS = ("stribeck", "coulomb", "tanh")
 _SQRT_2E = float(np.sqrt(2.0 * np.e))
 
 
-def friction(v: Array, p: PlantParams, model: FrictionModel = "stribeck") -> Array:
+def friction(v: ArrayLike, p: PlantParams, model: FrictionModel = "stribeck") -> Array:
     """Friction force [N] at velocity v [m/s], viscous part b v excluded (the plant adds it).
 
     * "stribeck" (the true plant's default; Simscape Translational Friction):
@@ -64,7 +65,7 @@ PRESSURE_LIMIT_FRACTION = 1.0 - MIN_DROP_FRACTION
 """|P_L| / P_s from which a run is flagged PRESSURE_LIMIT: there (3) ends and the floor takes over."""
 
 
-def load_flow_gain(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
+def load_flow_gain(P_L: ArrayLike, x_v: ArrayLike, p: PlantParams, min_drop: ArrayLike = 0.0) -> Array:
     """g3(x3, x4) = kq sqrt(Ps - sgn(x_v) P_L) [m^2/s], the static valve gain of (7).
 
     The pressure drop is clipped at ``min_drop`` [Pa] (0 for the plant:
@@ -76,12 +77,12 @@ def load_flow_gain(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0
     return p.kq * jnp.sqrt(jnp.maximum(drop, min_drop))
 
 
-def load_flow(P_L: Array, x_v: Array, p: PlantParams, min_drop: Array = 0.0) -> Array:
+def load_flow(P_L: ArrayLike, x_v: ArrayLike, p: PlantParams, min_drop: ArrayLike = 0.0) -> Array:
     """Q_L = g3(P_L, x_v) x_v [m^3/s], eq. (3)."""
     return load_flow_gain(P_L, x_v, p, min_drop) * x_v
 
 
-def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> tuple[Array, Array, Array]:
+def _mechanics(x: ArrayLike, p: PlantParams, d: ArrayLike, friction_model: FrictionModel) -> tuple[Array, Array, Array]:
     v, P_L, x_v = x[1], x[2], x[3]
     dx_L = v
     dv = load_acceleration(p.A * P_L, v, p, d, friction_model)
@@ -89,12 +90,12 @@ def _mechanics(x: Array, p: PlantParams, d: Array, friction_model: FrictionModel
     return dx_L, dv, dP_L
 
 
-def load_acceleration(force: Array, v: Array, p: PlantParams, d: Array, friction_model: FrictionModel) -> Array:
+def load_acceleration(force: ArrayLike, v: ArrayLike, p: PlantParams, d: ArrayLike, friction_model: FrictionModel) -> Array:
     """dv/dt [m/s^2] of the load under the hydraulic force [N], viscous damping, friction and d."""
     return (force - p.b * v - friction(v, p, friction_model)) / p.m + d
 
 
-def valve_rhs(xv: Array, u: Array, p: PlantParams) -> Array:
+def valve_rhs(xv: ArrayLike, u: ArrayLike, p: PlantParams) -> Array:
     """d/dt of the spool state: (1,) x_v of the reduced valve (5), or (3,) (x_v, x_v', x_v'') of the full (4)."""
     if xv.shape[0] == 1:
         return ((-xv[0] + p.K * u) / p.tau)[None]
@@ -103,7 +104,7 @@ def valve_rhs(xv: Array, u: Array, p: PlantParams) -> Array:
     return jnp.stack([x_v1, x_v2, x_v3])
 
 
-def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
+def plant_rhs(x: ArrayLike, u: ArrayLike, p: PlantParams, d: ArrayLike = 0.0,
               friction_model: FrictionModel = "stribeck") -> Array:
     """Time derivative of the reduced-valve plant (6).
 
@@ -120,7 +121,7 @@ def plant_rhs(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
     return jnp.concatenate([jnp.stack([dx_L, dv, dP_L]), valve_rhs(x[3:], u, p)])
 
 
-def plant_rhs_full(x: Array, u: Array, p: PlantParams, d: Array = 0.0,
+def plant_rhs_full(x: ArrayLike, u: ArrayLike, p: PlantParams, d: ArrayLike = 0.0,
                    friction_model: FrictionModel = "stribeck") -> Array:
     """Time derivative of the plant with the full third-order servovalve (4).
 

@@ -9,28 +9,28 @@ e.g. ``vmap`` over amplitudes.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
-from .fastmath import _polyval, sincos
+from .numerics._fastmath import _polyval, sincos
 
 __all__ = ["Sinusoid", "PointToPoint", "FunctionReference", "sinusoid", "point_to_point", "from_function"]
-
-Array = Any
 
 
 class Sinusoid(NamedTuple):
     """x_Ld = offset + amplitude sin(2 pi freq_hz t + phase)."""
 
-    amplitude: Array = 0.05
-    freq_hz: Array = 1.0
-    phase: Array = 0.0
-    offset: Array = 0.0
+    amplitude: ArrayLike = 0.05
+    freq_hz: ArrayLike = 1.0
+    phase: ArrayLike = 0.0
+    offset: ArrayLike = 0.0
 
-    def __call__(self, t: Array) -> Array:
+    def __call__(self, t: ArrayLike) -> Array:
         w = 2.0 * jnp.pi * self.freq_hz
         arg = w * t + self.phase
         s, c = sincos(arg)
@@ -38,7 +38,7 @@ class Sinusoid(NamedTuple):
         return jnp.stack([self.offset + a * s, a * w * c, -a * w**2 * s, -a * w**3 * c, a * w**4 * s])
 
 
-def sinusoid(amplitude: Array = 0.05, freq_hz: Array = 1.0, phase: Array = 0.0, offset: Array = 0.0) -> Sinusoid:
+def sinusoid(amplitude: ArrayLike = 0.05, freq_hz: ArrayLike = 1.0, phase: ArrayLike = 0.0, offset: ArrayLike = 0.0) -> Sinusoid:
     """The benchmark reference: x_Ld = offset + amplitude sin(2 pi freq_hz t + phase) [m]."""
     return Sinusoid(amplitude, freq_hz, phase, offset)
 
@@ -56,12 +56,12 @@ class PointToPoint(NamedTuple):
     ends, so x_Ld^(4) is continuous.  Holds x0 before and x1 after the move.
     """
 
-    x0: Array = 0.0
-    x1: Array = 0.05
-    t0: Array = 0.0
-    duration: Array = 0.5
+    x0: ArrayLike = 0.0
+    x1: ArrayLike = 0.05
+    t0: ArrayLike = 0.0
+    duration: ArrayLike = 0.5
 
-    def __call__(self, t: Array) -> Array:
+    def __call__(self, t: ArrayLike) -> Array:
         y = jnp.clip((t - self.t0) / self.duration, 0.0, 1.0)
         inside = (t > self.t0) & (t < self.t0 + self.duration)
         span = self.x1 - self.x0
@@ -72,7 +72,7 @@ class PointToPoint(NamedTuple):
         return jnp.stack(vals)
 
 
-def point_to_point(x0: Array = 0.0, x1: Array = 0.05, t0: Array = 0.0, duration: Array = 0.5) -> PointToPoint:
+def point_to_point(x0: ArrayLike = 0.0, x1: ArrayLike = 0.05, t0: ArrayLike = 0.0, duration: ArrayLike = 0.5) -> PointToPoint:
     """Smooth (C^4) rest-to-rest move from x0 to x1 over [t0, t0 + duration]."""
     return PointToPoint(x0, x1, t0, duration)
 
@@ -82,7 +82,7 @@ class FunctionReference(NamedTuple):
 
     fn: Callable[[Array], Array]
 
-    def __call__(self, t: Array) -> Array:
+    def __call__(self, t: ArrayLike) -> Array:
         derivs = [self.fn]
         for _ in range(4):
             prev = derivs[-1]

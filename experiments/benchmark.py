@@ -128,9 +128,9 @@ def _cost(fn, *args) -> dict:
     return {"flops": float(c.get("flops", np.nan)), "transcendentals": float(c.get("transcendentals", np.nan))}
 
 
-def _case_loop(st, init: bool, dyn, case):
+def _case_loop(static, init_trajectory: bool, traced, case):
     """(closed loop, initial state) of one case, as the batch binds it: what the flop counts differentiate."""
-    return eji.bind_case(st, init, dyn, case)
+    return eji.bind_case(static, init_trajectory, traced, case)
 
 
 def flop_count(n: int = 64) -> dict:
@@ -145,8 +145,8 @@ def flop_count(n: int = 64) -> dict:
     let XLA fold some of the law away.
     """
     cases = ej.sample_cases(jax.random.key(0), n)
-    st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=0.01)
-    bound = lambda case: _case_loop(st, init, dyn, case)  # noqa: E731
+    static, init_trajectory, traced = ej.prepare_batch(cases, "arc", solver="rk4", t_final=0.01)
+    bound = lambda case: _case_loop(static, init_trajectory, traced, case)  # noqa: E731
     s0 = jax.vmap(lambda case: bound(case)[1])(cases)
 
     def per_case(fn):
@@ -157,7 +157,7 @@ def flop_count(n: int = 64) -> dict:
     step = per_case(lambda loop, s: loop.step(s, 3)[0])
     per_step = 4 * rhs["flops"] + (step["flops"] - rhs["flops"])
     # the law alone at the cases' starting points, both partial strategies (the same law)
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     point = (cases.x0, jnp.zeros(n), cases.theta_hat0, jax.vmap(setup.ref)(jnp.full(n, 0.01)))
     law = {partials: _cost(jax.vmap(lambda x, xi, th, r, partials=partials: ej.arc_control(
         x, xi, th, r, setup.model, setup.gains, setup.bounds, partials=partials)[0]), *point)["flops"] / n
@@ -182,14 +182,14 @@ def gradient_flop_count(n: int = 64) -> dict:
     """
     cases = ej.tuning_cases(jax.random.key(1), n)
     program = ej.loss_program(cases, "arc", "primal", solver="rk4", t_final=0.01, stages="unrolled")
-    st, init, space, dyn, base = program.st, program.init, program.space, program.dyn, program.base
+    static, init_trajectory, space, traced, base = program.static, program.init_trajectory, program.space, program.traced, program.base
     # the tuned gains per case, differentiated as such: the program decodes them once per run, not per step
     decoded = space.decode(program.unravel(program.flat0), base)
     flats = {name: jnp.broadcast_to(jnp.asarray(getattr(decoded, name)), (n,) + jnp.shape(getattr(decoded, name)))
              for name in space.names}
 
     def bound(tuned, case):
-        return _case_loop(st, init, dyn._replace(gains=eji.with_fields(base, **tuned)), case)
+        return _case_loop(static, init_trajectory, traced._replace(gains=eji.with_fields(base, **tuned)), case)
 
     s0 = jax.vmap(lambda f, c: bound(f, c)[1])(flats, cases)
     step = jax.vmap(lambda f, s, c: bound(f, c)[0].step(s, 3)[0])
@@ -262,8 +262,8 @@ def memory_vs_steps(step_counts, n_cases: int = 1024) -> list:
     cases = _sharded(ej.sample_cases(jax.random.key(0), n_cases), n_cases)
     out = []
     for steps in step_counts:
-        st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
-        compiled = eji.batch_program.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile()
+        static, init_trajectory, traced = ej.prepare_batch(cases, "arc", solver="rk4", t_final=steps * 2e-5)
+        compiled = eji.batch_program.lower(static, init_trajectory, ej.case_sharding(n_cases).mesh, traced, cases).compile()
         out.append({"cases": n_cases, "steps": steps, **_memory(compiled)})
     return out
 
@@ -294,7 +294,7 @@ def gradient_memory(n_cases: int, steps: int) -> dict:
 
 
 def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     cases = ej.sample_cases(jax.random.key(2), n_cases)
     steps = round(t_final / setup.dt)
     ours = {}
@@ -316,7 +316,7 @@ def peer_diffrax(n_cases: int, t_final: float, repeats: int) -> dict:
 
 
 def peer_scipy(n_cases: int, t_final: float) -> dict:
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     cases = ej.sample_cases(jax.random.key(2), n_cases)
     final_e = np.asarray(ej.run_batch(cases, "arc", solver="rk4", t_final=t_final).metrics.final_e)
     steps = round(t_final / setup.dt)
@@ -377,12 +377,12 @@ def engine(n_matched: int, n_tuning: int, t_final: float, chunk: int = 1024) -> 
     return out
 
 
-def _finite(tree):
+def all_finite(tree):
     """The report with NaN/inf as null (strict JSON), e.g. a cost XLA does not report."""
     if isinstance(tree, dict):
-        return {k: _finite(v) for k, v in tree.items()}
+        return {k: all_finite(v) for k, v in tree.items()}
     if isinstance(tree, (list, tuple)):
-        return [_finite(v) for v in tree]
+        return [all_finite(v) for v in tree]
     if isinstance(tree, float) and not np.isfinite(tree):
         return None
     return tree
@@ -423,7 +423,7 @@ def main() -> None:
         report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                               "devices": N_DEVICES, "jax": jax.__version__}, "quick": args.quick,
                   "engine": engine(*size["engine"])}
-        write_json_atomic(args.out / "engine.json", _finite(report))
+        write_json_atomic(args.out / "engine.json", all_finite(report))
         print(f"wrote {args.out / 'engine.json'}")
         return
     report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
@@ -485,7 +485,7 @@ def main() -> None:
                        "numpy_rk4": "left out: the law's partials come from JAX autodiff; a NumPy peer would need "
                                     "them derived by hand (a second implementation of the law)"}
     _print_table(report)
-    write_json_atomic(args.out / "benchmark.json", _finite(report))
+    write_json_atomic(args.out / "benchmark.json", all_finite(report))
     print(f"wrote {args.out / 'benchmark.json'}")
 
 

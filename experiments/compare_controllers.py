@@ -2,7 +2,7 @@
 
     python experiments/compare_controllers.py [--t-final 2.0] [--out results/compare]
 
-Runs ARC, DRC, AC, nominal backstepping and PID on ``ej.default_benchmark()``,
+Runs ARC, DRC, AC, nominal backstepping and PID on ``ej.default_setup()``,
 prints a table, and writes ``OUT/compare.json`` and ``OUT/compare.png``.
 """
 
@@ -39,7 +39,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--t-final", type=float, default=2.0)
     ap.add_argument("--out", type=Path, default=Path("results/compare"))
     args = ap.parse_args(argv)
-    bench = ej.default_benchmark()
+    bench = ej.default_setup()
     t0 = time.perf_counter()
     res = ej.compare_controllers(bench, t_final=args.t_final, progress=tqdm)
     wall = time.perf_counter() - t0
@@ -53,7 +53,7 @@ def main(argv=None) -> dict:
         print(f"{LABELS[k]:<10} {1e6 * r['rms_e']:11.2f} {1e6 * r['max_e']:11.2f} {1e6 * r['max_e1']:13.2f} "
               f"{1e3 * r['max_u']:12.2f} {int(r['status']):7d}")
     write_json_atomic(args.out / "compare.json", {
-        "benchmark": "ehs_jax.default_benchmark()", "t_final": args.t_final, "engine": engine, "t_settle": t_settle,
+        "benchmark": "ehs_jax.default_setup()", "t_final": args.t_final, "engine": engine, "t_settle": t_settle,
         "units": {"rms_e": "m", "max_e": "m", "max_e1": "m", "max_u": "A"}, "controllers": rows,
         "wall_s": wall,
     })

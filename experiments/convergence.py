@@ -58,7 +58,7 @@ def _benchmark(name: str, n: int, gains_path: Path):
 
 def _run(cases, gains, scenario, t_final, numerics, repeats):
     run = lambda: ej.run_batch(cases, "arc", gains=gains, scenario=scenario, t_final=t_final,  # noqa: E731
-                               t_settle=t_final / 2, u_limit=0.03, chunk_size=cases.n, **numerics)
+                               t_settle=t_final / 2, u_limit=ej.VALVE_CURRENT_LIMIT, chunk_size=cases.n, **numerics)
     start = time.perf_counter()
     res = run()
     first = time.perf_counter() - start

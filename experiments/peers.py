@@ -24,13 +24,13 @@ import numpy as np
 import ehs_jax as ej
 
 
-def case_ode(case: ej.Cases, setup: ej.Benchmark) -> ej.ClosedLoopODE:
+def case_ode(case: ej.Cases, setup: ej.Setup) -> ej.ClosedLoopODE:
     """ej.closed_loop_ode of one case (traceable: works under vmap and jit)."""
     return ej.closed_loop_ode(case.plant, setup.model, setup.gains, setup.bounds, setup.ref,
                               theta_hat0=case.theta_hat0, x0=case.x0, disturbance=case.disturbance)
 
 
-def final_error(case: ej.Cases, setup: ej.Benchmark, y: jnp.ndarray, t_final: float) -> jnp.ndarray:
+def final_error(case: ej.Cases, setup: ej.Setup, y: jnp.ndarray, t_final: float) -> jnp.ndarray:
     """|x_L(T) - x_Ld(T)| [m] from a peer's final flat state."""
     return jnp.abs(case_ode(case, setup).physical(y)[0] - setup.ref(jnp.asarray(t_final))[0])
 
@@ -56,7 +56,7 @@ def diffrax_solver():
     return RK4()
 
 
-def diffrax_batch(cases: ej.Cases, setup: ej.Benchmark, t_final: float):
+def diffrax_batch(cases: ej.Cases, setup: ej.Setup, t_final: float):
     """A jitted function () -> (n,) final |e| of every case: vmap of diffeqsolve, fixed step setup.dt."""
     import diffrax
 
@@ -74,7 +74,7 @@ def diffrax_batch(cases: ej.Cases, setup: ej.Benchmark, t_final: float):
     return lambda: fn(cases)
 
 
-def scipy_cases(cases: ej.Cases, setup: ej.Benchmark, t_final: float, method: str, rtol=1e-8, atol=1e-12):
+def scipy_cases(cases: ej.Cases, setup: ej.Setup, t_final: float, method: str, rtol=1e-8, atol=1e-12):
     """solve_ivp per case on a jitted right-hand side: (wall s per case, final |e| (n,), rhs calls (n,))."""
     from scipy.integrate import solve_ivp
 

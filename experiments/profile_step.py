@@ -128,12 +128,12 @@ def _program(name: str, n_cases: int, steps: int, stages: str):
     t_final = steps * 2e-5
     if name == "forward":
         cases = jax.device_put(ej.sample_cases(jax.random.key(0), n_cases), ej.case_sharding(n_cases))
-        st, init, dyn = ej.prepare_batch(cases, "arc", solver="rk4", t_final=t_final, stages=stages)
-        return eji.batch_program.lower(st, init, ej.case_sharding(n_cases).mesh, dyn, cases).compile(), (dyn, cases)
+        static, init_trajectory, traced = ej.prepare_batch(cases, "arc", solver="rk4", t_final=t_final, stages=stages)
+        return eji.batch_program.lower(static, init_trajectory, ej.case_sharding(n_cases).mesh, traced, cases).compile(), (traced, cases)
     cases = jax.device_put(ej.tuning_cases(jax.random.key(1), n_cases), ej.case_sharding(n_cases))
     program = ej.loss_program(cases, "arc", name.split("-")[1], solver="rk4", t_final=t_final, stages=stages)
     # the compiled program takes the traced arguments only: the loop inputs, the base gains, flat, cases
-    return program.lower(program.flat0, cases).compile(), (program.dyn, program.base, program.flat0, cases)
+    return program.lower(program.flat0, cases).compile(), (program.traced, program.base, program.flat0, cases)
 
 
 def profile(n_cases: int, steps: int, stages: str | None = None, program: str = "forward") -> dict:

@@ -15,14 +15,14 @@ Scenarios (see ``ej.MATCHED`` and ``ej.REALISTIC``):
              Stribeck friction, |u| <= 30 mA, 2 kHz ZOH control, 1 um RMS
              position noise and 0.1 % of Ps RMS pressure noise.
 A case whose |P_L| reaches the stall pressure is counted "force-limited"
-(a saturated actuator), apart from the unstable ones.
+(a saturated actuator), apart from the diverged ones.
 The same N cases (``ej.sample_cases``: theta over Omega_theta, mixed constant /
 sinusoid / band-limited d~, random x0 and theta_hat(0)) run under both.  For
 each controller and scenario it also runs the worst-case search (projected
 gradient ascent, ``ej.worst_case_search``; the ARC family in one joint search
 from the same starts, PID alone) and random sampling at the same number of
 simulations, and re-runs every failed case (DIVERGED or MAX_STEPS) under a
-tight reference (Dopri8 at rtol = atol = 1e-10): a case counts as unstable
+tight reference (Dopri8 at rtol = atol = 1e-10): a case counts as diverged
 only if it diverges there too.  A case that used up its step budget at the
 force limit is counted apart, not re-run.  Writes OUT/robustness.json and OUT/*.png.
 """
@@ -57,7 +57,7 @@ SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "ma
 
 
 REFERENCE = dict(solver="dopri8", rtol=1e-10, atol=1e-10, max_steps=1_000_000)
-"""The tight reference that decides whether a failed case is unstable.
+"""The tight reference that decides whether a failed case diverged.
 
 Its budget is above the 645k steps the hardest clean matched case traced took
 over 2 s (near the stall pressure, docs/trust.md); a case that uses it up
@@ -94,7 +94,7 @@ def _has(status: np.ndarray, flag: ej.Status) -> np.ndarray:
     return (status & int(flag)) != 0
 
 
-def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
+def _recheck_diverged(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
     """Re-run a controller's failed cases under the tight reference: integrator artefact or instability.
 
     A case that used up its step budget at the force limit is not re-run: |P_L| at the stall
@@ -107,10 +107,10 @@ def _recheck_unstable(cases, res, controller, setup, scenario, t_final, t_settle
                       & ~np.asarray(res.metrics.diverged))
     idx = np.flatnonzero(failed & ~stuck_at_limit)
     out = {"n": int(failed.sum()), "rechecked": int(idx.size), "force_limited_max_steps": int(stuck_at_limit.sum()),
-           "reference": REFERENCE, "still_unstable": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
+           "reference": REFERENCE, "still_diverged": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
     if idx.size:
         again = _at_reference(cases, idx, controller, setup, scenario, t_final, t_settle)
-        out["still_unstable"] = int(np.sum(again.diverged))
+        out["still_diverged"] = int(np.sum(again.diverged))
         out["max_steps_at_reference"] = int(np.sum(_has(again.status, ej.Status.MAX_STEPS)))
     return out
 
@@ -147,8 +147,8 @@ def _table(name: str, rows: dict) -> None:
         rms, wc = r["rms_e"], r["worst_case"] or {"rms_e": None, "ratio_to_random": None}
         fmt = lambda v, s=1e6: f"{v * s:9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
         print(f"{LABELS[c]:<9} {fmt(rms['p50'])} {fmt(rms['p95'])} {fmt(rms['max'])} {fmt(r['max_e']['p95']):>10} "
-              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['unstable_recheck']['n']:9d} {r['unstable_recheck']['rechecked']:7d} "
-              f"{r['unstable_recheck']['still_unstable']:7d} "
+              f"{fmt(r['max_u']['p95'], 1e3):>10} {r['diverged_recheck']['n']:9d} {r['diverged_recheck']['rechecked']:7d} "
+              f"{r['diverged_recheck']['still_diverged']:7d} "
               f"{r['force_limited']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
@@ -213,7 +213,7 @@ def main(argv=None) -> dict:
     starts = args.search_starts or (8 if big else 4)
     iters = args.search_iters or (5 if big else 2)
     t_settle = min(args.t_settle, args.t_final / 2)
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     key_cases, key_search = jax.random.split(jax.random.key(args.seed))
     cases = ej.sample_cases(key_cases, args.cases, model=setup.model, bounds=setup.bounds)
 
@@ -236,9 +236,9 @@ def main(argv=None) -> dict:
         "devices": jax.device_count(), "processes": jax.process_count(), "machine": platform.machine(), "jax": jax.__version__,
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1",
                   "max_pressure": "1 (|P_L| / stall pressure)", "force_limit_frac": "1 (of the time)"},
-        "percentiles": "over stable cases; unstable counted separately",
-        "unstable_recheck": "each controller's n failed cases (DIVERGED or MAX_STEPS): the rechecked ones re-run "
-                            "under the reference, still_unstable of them diverge there too and max_steps_at_reference "
+        "percentiles": "over the cases that did not diverge; the diverged counted separately",
+        "diverged_recheck": "each controller's n failed cases (DIVERGED or MAX_STEPS): the rechecked ones re-run "
+                            "under the reference, still_diverged of them diverge there too and max_steps_at_reference "
                             "stay undecided; force_limited_max_steps used up the budget at the force limit and "
                             "are not re-run",
     }, "scenarios": {}}
@@ -252,9 +252,9 @@ def main(argv=None) -> dict:
                                chunk_size=args.chunk, save_dt=save_dt, fields=("e", "u", "theta_hat", "V4"),
                                progress=True)
             summary = res.summary()
-            rows[c] = {**{k: summary[k] for k in SUMMARY}, "unstable": summary["unstable"],
+            rows[c] = {**{k: summary[k] for k in SUMMARY}, "diverged": summary["diverged"],
                        "force_limited": summary["force_limited"], "worst_case": None, "wall_s": res.wall_s,
-                       "unstable_recheck": _recheck_unstable(cases, res, c, setup, scenario, args.t_final, t_settle)}
+                       "diverged_recheck": _recheck_diverged(cases, res, c, setup, scenario, args.t_final, t_settle)}
             if s_name == "matched" and c in ("arc", "drc"):
                 check = _theorem1a_check(cases, res, c, setup, scenario, args.t_final, t_settle)
                 rows[c]["theorem1a"] = check

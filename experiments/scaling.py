@@ -33,7 +33,7 @@ def _measure(args) -> dict:
     import jax
     import numpy as np
 
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     cases = ej.sample_cases(jax.random.key(args.seed), args.cases, model=setup.model, bounds=setup.bounds)
     run = lambda: ej.run_batch(cases, "arc", setup=setup, t_final=args.t_final, t_settle=args.t_final / 2)  # noqa: E731
     start = time.perf_counter()

@@ -77,7 +77,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
 
-U_MAX = 0.03
+U_MAX = ej.VALVE_CURRENT_LIMIT  # the current the tuned gains must stay within [A]
 ARC_PARAMS = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma")
 # fractions of the tuned step (in log-gain space) tried by the safety back-off, largest first
 FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
@@ -98,7 +98,7 @@ def _evaluate(cases, controller, gains, t_final, numerics=None, label=""):
     summary["wall_s"] = res.wall_s
     print(f"  {label:<28} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  p95 {_fmt(summary['p95_rms_e'], 1e6)} um"
           f"  max|u| {_fmt(summary['max_u'], 1e3)} mA  max|P_L|/P_s {_fmt(summary['max_pressure'], 1)}"
-          f"  unstable {summary['n_unstable']}/{summary['n']}")
+          f"  diverged {summary['n_diverged']}/{summary['n']}")
     return summary, np.asarray(res.metrics.rms_e)
 
 
@@ -197,7 +197,7 @@ def main() -> None:
     half = heldout.take(np.arange(min(args.tight_cases, args.heldout)))
     # from the training stream, past every step's batch: disjoint from the held-out key
     validation = ej.tuning_cases(jax.random.fold_in(k_train, 10 ** 6), args.validation)
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     initial = {"arc": ej.replace(setup.gains, filter_pole=args.filter_pole), "pid": setup.pid_gains}
     report, runs, rms = {}, {}, {}
     for controller in ("arc", "pid"):
@@ -208,15 +208,15 @@ def main() -> None:
         runs[controller.upper()] = res
         print(f"{controller.upper()}: selection on {validation.n} validation cases ({res.n_rejected} rejected steps, "
               f"{res.wall_s:.0f} s)")
-        unstable = "start" if controller == "pid" else "none"
-        kw = dict(u_limit=U_MAX, unstable=unstable, scenario=ej.TUNING, t_final=args.t_final, progress=True)
+        allowed = "start" if controller == "pid" else "none"
+        kw = dict(u_limit=U_MAX, allow_diverged=allowed, scenario=ej.TUNING, t_final=args.t_final, progress=True)
         first = ej.select_validated(res, validation, n_best=args.n_best, **kw)
         # none of the visited points holds: step back from the last one toward the start
         bo = first if first.gains is not None else ej.back_off(res, validation, fractions=FRACTIONS, **kw)
         tried = first.tried + (bo.tried if bo is not first else [])
         for t in tried:
             where = f"step {t['step']}" if "step" in t else f"fraction {t['fraction']:.2f}"
-            print(f"  {where}: unstable {t['n_unstable']}/{t['n']}, over stable cases "
+            print(f"  {where}: diverged {t['n_diverged']}/{t['n']}, over stable cases "
                   f"max|u| {_fmt(t['max_u'], 1e3)} mA, max|P_L|/P_s {_fmt(t['max_pressure'], 1)}, "
                   f"mean rms_e {_fmt(t['mean_rms_e'], 1e6)} um")
         tuned = bo.gains
@@ -238,7 +238,7 @@ def main() -> None:
                             "mean_rms_e_tight": at_half["mean_rms_e"],
                             "relative_change": abs(at_half["mean_rms_e"] / at_dt["mean_rms_e"] - 1)
                             if at_dt["mean_rms_e"] and at_half["mean_rms_e"] else None,
-                            "n_unstable_tight": at_half["n_unstable"]},
+                            "n_diverged_tight": at_half["n_diverged"]},
             "improvement": ratio}
     arc, pid = report["arc"], report["pid"]
     data = {
@@ -254,7 +254,7 @@ def main() -> None:
         "heldout_before": arc["heldout_before"], "heldout_after": arc["heldout_after"],
         "tight_check": arc["tight_check"], "improvement": arc["improvement"],
         "targets": {"improvement_at_least_10x": bool(arc["improvement"] and arc["improvement"] >= 10),
-                    "no_unstable_heldout": arc["heldout_after"]["n_unstable"] == 0,
+                    "no_diverged_heldout": arc["heldout_after"]["n_diverged"] == 0,
                     "max_u_within_u_max": bool(arc["heldout_after"]["max_u"] is not None
                                               and arc["heldout_after"]["max_u"] <= U_MAX),
                     "tight_within_10pct": bool(arc["tight_check"]["relative_change"] is not None

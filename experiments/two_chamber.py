@@ -62,7 +62,7 @@ def _frequencies(p: ej.PlantParams) -> dict:
     return out
 
 
-def _closed_loop(setup: ej.Benchmark) -> dict:
+def _closed_loop(setup: ej.Setup) -> dict:
     cyl = ej.CylinderParams(air_fraction=0.0, C_ext=0.0, C_in=setup.plant.Ctm, dp_laminar=1e-3)
     paper = dataclasses.replace(setup.plant, Ps=setup.plant.Ps - cyl.P_r)
     rows = []
@@ -84,7 +84,7 @@ def _closed_loop(setup: ej.Benchmark) -> dict:
             "cylinder": "air 0, C_ext 0, C_in = Ctm, p_cr 1e-3 Pa (the reduction's assumptions)", "rows": rows}
 
 
-def _force_limit(setup: ej.Benchmark, n: int, key) -> dict:
+def _force_limit(setup: ej.Setup, n: int, key) -> dict:
     cases = ej.tuning_cases(key, n)
     tuned = {c: ej.load_gains(ROOT / "results" / "tune" / f"{c}_gains.json") for c in ("arc", "pid")}
     runs = {}
@@ -100,7 +100,7 @@ def _force_limit(setup: ej.Benchmark, n: int, key) -> dict:
             runs[f"{label} / {plant}"] = {
                 "max_pressure_p50": float(np.median(m.max_pressure[done])),
                 "max_pressure_max": float(np.max(m.max_pressure[done])),
-                "force_limited": int(limited.sum()), "unstable": int(np.sum(np.asarray(m.diverged))),
+                "force_limited": int(limited.sum()), "diverged": int(np.sum(np.asarray(m.diverged))),
                 "force_limit_frac_mean_of_limited": float(np.mean(np.asarray(m.force_limit_frac)[limited]))
                 if limited.any() else 0.0,
                 "rms_e_p50_m": float(np.median(np.asarray(m.rms_e)[done])), "wall_s": res.wall_s}
@@ -109,7 +109,7 @@ def _force_limit(setup: ej.Benchmark, n: int, key) -> dict:
                 P = np.asarray(res.trajectories.x)[done][..., 2:4]
                 r.update(chamber_pressure_min_Pa=float(P.min()), chamber_pressure_max_over_Ps=float(P.max() / setup.plant.Ps))
             print(f"{label:12s} {plant:12s} max|P_L|/P_stall p50 {r['max_pressure_p50']:.3f} max "
-                  f"{r['max_pressure_max']:.3f}; force-limited {r['force_limited']}/{n}, unstable {r['unstable']}")
+                  f"{r['max_pressure_max']:.3f}; force-limited {r['force_limited']}/{n}, diverged {r['diverged']}")
     return {"cases": n, "scenario": "ej.REALISTIC (full valve, Stribeck, 30 mA, 2 kHz ZOH, noise), plant paper or "
                                     "two-chamber (each case's drawn cylinder)", "runs": runs}
 
@@ -149,7 +149,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
-    setup = ej.default_benchmark()
+    setup = ej.default_setup()
     start = time.perf_counter()
     freq = _frequencies(ej.PlantParams())
     loop = _closed_loop(setup)

@@ -4,7 +4,7 @@
     python tests/mutations.py --list     # what each mutation changes
     python tests/mutations.py --only xi_term_dropped
 
-Each mutation is a one-line source edit of one function of :mod:`ehs_jax.arc`.
+Each mutation is a one-line source edit of one function of :mod:`ehs_jax.controllers._arc`.
 A worker process imports the package, re-executes that function's edited
 source in its module (so every caller in the module sees it), and runs the law's
 test files with pytest.  The script first runs the same tests unmutated (they
@@ -44,25 +44,25 @@ class Mutation(NamedTuple):
 
 MUTATIONS = {
     "theta_contraction_sign": Mutation(
-        "ehs_jax.arc", "_step2", "- alpha3e - adapt2) / thp[2]", "- alpha3e + adapt2) / thp[2]",
+        "ehs_jax.controllers._arc", "_step2", "- alpha3e - adapt2) / thp[2]", "- alpha3e + adapt2) / thp[2]",
         "(28): the sign of the d alpha2/d theta_hat . Gamma tau3 contraction flipped"),
     "xi_term_dropped": Mutation(
-        "ehs_jax.arc", "_calculable_flow_nonzero", "_XI: P.x[0] - P.r[0]}", "}",
+        "ehs_jax.controllers._arc", "_calculable_flow_nonzero", "_XI: P.x[0] - P.r[0]}", "}",
         "(23), (38): the d alpha/d xi . e1 term dropped from the calculable flow"),
     "x4_factor_dropped": Mutation(
-        "ehs_jax.arc", "_step3", "jax.grad(load_flow)(x3, x4, p, min_drop)",
+        "ehs_jax.controllers._arc", "_step3", "jax.grad(load_flow)(x3, x4, p, min_drop)",
         "jax.grad(load_flow_gain)(x3, x4, p, min_drop)",
         "(36), (41): dg3/dx3 in place of dQ_L/dx3 = x4 dg3/dx3"),
     "phi4c_takes_x_v": Mutation(
-        "ehs_jax.arc", "_step3", "(dQL_dx3 - D3.d_x3) * (f3 + QL)", "(dQL_dx3 - D3.d_x3) * (f3 + x4)",
+        "ehs_jax.controllers._arc", "_step3", "(dQL_dx3 - D3.d_x3) * (f3 + QL)", "(dQL_dx3 - D3.d_x3) * (f3 + x4)",
         "(41): phi4c with x_v in place of Q_L"),
     "theta1M_is_theta1min": Mutation(
-        "ehs_jax.arc", "_step1", "h2 = (thM[0] ** 2 *", "h2 = (b.theta_min[0] ** 2 *",
+        "ehs_jax.controllers._arc", "_step1", "h2 = (thM[0] ** 2 *", "h2 = (bounds.theta_min[0] ** 2 *",
         "(15): theta1min in place of theta1M in h2"),
     "projection_is_clip": Mutation(
-        "ehs_jax.arc", "_theta_pi",
-        "smooth_projection(th[i], b.theta_min[i], b.theta_max[i], b.eps_theta[i])",
-        "jnp.clip(th[i], b.theta_min[i], b.theta_max[i])",
+        "ehs_jax.controllers._arc", "_theta_pi",
+        "smooth_projection(th[i], bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])",
+        "jnp.clip(th[i], bounds.theta_min[i], bounds.theta_max[i])",
         "Property 1: the smooth projection replaced by a clip to Omega_theta"),
 }
 

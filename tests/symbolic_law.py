@@ -1,6 +1,6 @@
 """An independent, symbolic derivation of the ARC law (test-only oracle).
 
-The production law (:mod:`ehs_jax.arc`) takes every backstepping partial by
+The production law (:mod:`ehs_jax.controllers._arc`) takes every backstepping partial by
 forward-mode autodiff.  This module derives the same law a second way: the
 paper's formulas (9)-(47), with the design notes' corrections
 (``/work/shared/design-notes.md`` section 1), are written as SymPy expressions
@@ -92,7 +92,7 @@ def _projection_piecewise():
     t, lo, hi, eps, y, rr = sp.symbols("t lo hi eps y rr", real=True)
     smooth = 35 * rr**4 - 84 * rr**5 + 70 * rr**6 - 20 * rr**7
     E = sp.expand(sp.integrate(1 - smooth, (rr, 0, y)))
-    # the profile documented in ehs_jax.projection, derived here from the smoothstep
+    # the profile documented in ehs_jax.controllers._projection, derived here from the smoothstep
     assert sp.expand(E - (y - 7 * y**5 + 14 * y**6 - 10 * y**7 + sp.Rational(5, 2) * y**8)) == 0
     assert E.subs(y, 1) == sp.Rational(1, 2)
     width = 2 * eps

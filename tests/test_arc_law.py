@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import ehs_jax as ej
-from ehs_jax import arc as arc_mod
+from ehs_jax.controllers import _arc as arc_mod
 
 
 def _random_point(rng, bounds, near_zero=False):

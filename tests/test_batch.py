@@ -14,7 +14,7 @@ import pytest
 import ehs_jax as ej
 
 T_FINAL, T_SETTLE, SAVE = 0.02, 0.01, 10
-SETUP = ej.default_benchmark()
+SETUP = ej.default_setup()
 
 
 def _cases(n=3, **kw):
@@ -134,7 +134,7 @@ def test_unrolled_rk4_stages_equal_the_stage_scan(batch_result, drift_cases):
         np.testing.assert_allclose(getattr(res.metrics, name), getattr(batch_result.metrics, name), rtol=1e-10,
                                    atol=1e-300, err_msg=name)
     # "auto" unrolls only where the longer compile pays
-    from ehs_jax.batch import _pick_stages
+    from ehs_jax.studies._batch import _pick_stages
     assert _pick_stages("auto", int(ej.UNROLL_CASE_STEPS)) == "unrolled"
     assert _pick_stages("auto", int(ej.UNROLL_CASE_STEPS) - 1) == "scan"
     assert _pick_stages("scan", 10 ** 12) == "scan"
@@ -182,7 +182,7 @@ def test_unstable_cases_are_counted_never_dropped(drift_cases):
     assert np.array_equal(flagged, (res.metrics.status & int(ej.Status.DIVERGED)) != 0)
     assert 0 < flagged.sum() < 3, res.metrics
     s = res.summary()
-    assert s["unstable"] == int(flagged.sum()) and s["n"] == 3
+    assert s["diverged"] == int(flagged.sum()) and s["n"] == 3
     stable_rms = np.asarray(res.metrics.rms_e)[~flagged]
     assert s["rms_e"]["max"] == pytest.approx(float(stable_rms.max()))
 
@@ -282,8 +282,8 @@ def test_a_rerun_loads_every_compiled_program_from_the_cache(tmp_path):
 # ---------------------------------------------------------------- worst case
 
 def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
-    from ehs_jax import worst_case as wc_mod
-    from ehs_jax.batch import prepare_batch
+    from ehs_jax.studies import _worst_case as wc_mod
+    from ehs_jax import prepare_batch
 
     box = wc_mod._default_box(SETUP)
     key = jax.random.key(4)
@@ -298,14 +298,14 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # test_gradients, which checks the adaptive derivative another way).
     smooth = ej.MATCHED._replace(plant_friction="tanh")
     tight = dict(solver="rk4", dt=2e-5)
-    st, init, dyn = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
+    static, init_trajectory, traced = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
                                   t_settle=T_SETTLE, scenario=smooth, **tight)
     # ARC and DRC on a controller axis, at the shapes the joint search below uses
     # ((2, 2, 6) for gradients, (2, 8, 6) for its random baseline), so that it
     # reuses these two compilations
     configs = jax.tree_util.tree_map(lambda a, b: jnp.stack([jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)]),
                                      ej.ARC, ej.DRC)
-    args = (st, init, ej.case_sharding(2).mesh, dyn, configs, box, SETUP)  # the mesh the search picks for 2 or 8 starts
+    args = (static, init_trajectory, ej.case_sharding(2).mesh, traced, configs, box, SETUP)  # the mesh the search picks for 2 or 8 starts
     value, _, grad = wc_mod._value_and_grad(*args, jnp.stack([q, q]))
 
     def forward(points):  # (n, 6) -> (2, n) rms_e, evaluated 8 points per call
@@ -339,7 +339,7 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
 
 
 def test_worst_case_ratio_to_a_diverged_random_sample_is_no_number():
-    from ehs_jax.worst_case import _default_box, _result
+    from ehs_jax.studies._worst_case import _default_box, _result
 
     box = _default_box(SETUP)
     hist = np.array([[1e-4, 2e-4], [3e-4, 2.5e-4]])      # (iterations, starts)
@@ -354,3 +354,15 @@ def test_worst_case_ratio_to_a_diverged_random_sample_is_no_number():
     assert d["random_worst_rms_e"] is None and d["ratio_to_random"] is None and d["random_diverged"] == 1
     assert d["rms_e"] == pytest.approx(3e-4)
     json.dumps(d, allow_nan=False)
+
+
+def test_one_rule_says_which_current_a_study_counts():
+    setup = ej.default_setup()
+    assert ej.counted_current(None, scenario=ej.MATCHED, setup=setup) == ej.VALVE_CURRENT_LIMIT == 0.03
+    assert ej.counted_current(None, scenario=ej.REALISTIC, setup=setup._replace(u_limit=1.0)) == ej.REALISTIC.u_max
+    assert ej.counted_current(None, scenario=ej.MATCHED, setup=setup._replace(u_limit=0.01)) == 0.01
+    assert ej.counted_current(0.02, scenario=ej.REALISTIC, setup=setup) == 0.02
+    # run_batch counts against it: a setup's tiny limit is exceeded all the time
+    cases = _cases(2)
+    low = ej.run_batch(cases, "pid", setup=setup._replace(u_limit=1e-12), t_final=T_FINAL, solver="rk4")
+    np.testing.assert_array_equal(np.asarray(low.metrics.sat_frac), 1.0)

@@ -154,11 +154,11 @@ def test_theorem1b_arc_plateaus_far_below_drc_at_the_default_gamma(model, gains,
 
 def test_reduced_valve_coordinates_keep_x_v_past_the_pressure_limit(model, gains, bounds):
     # the loop integrates q = Q_L (drop floored) in place of x_v: invertible on both sides of |P_L| = Ps
-    from ehs_jax.loop import _bind
-    from ehs_jax.simulation import _prepare
+    from ehs_jax.simulation._loop import bind
+    from ehs_jax.simulation._problem import prepare
 
-    st, init, dyn = _prepare(model, model, gains, bounds, REF, t_final=0.1, theta_hat0=ej.theta_from_plant(model))
-    loop, _ = _bind(st, dyn, init)
+    static, init_trajectory, traced = prepare(model, model, gains, bounds, REF, t_final=0.1, theta_hat0=ej.theta_from_plant(model))
+    loop, _ = bind(static, traced, init_trajectory)
     Ps = float(model.Ps)
     for x in ([0.01, 0.2, 0.3 * Ps, 4e-5], [0.0, -0.1, 1.2 * Ps, 3e-5], [0.0, 0.1, -1.5 * Ps, -2e-5],
               [0.0, 0.0, 2.0 * Ps, -1e-5]):

@@ -43,7 +43,7 @@ class SlidingMode(ej.Controller):
 
 
 LAW = SlidingMode()
-SETUP = ej.default_benchmark()
+SETUP = ej.default_setup()
 
 
 def _law_numpy(x, t, g):

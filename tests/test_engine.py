@@ -12,7 +12,7 @@ from scipy.integrate import simpson
 
 import ehs_jax as ej
 
-BENCH = ej.default_benchmark()
+BENCH = ej.default_setup()
 T, SETTLE = 0.02, 0.0123  # t_settle off any grid: it must be a step boundary of its own
 
 
@@ -119,7 +119,7 @@ def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
                        ("max_pressure", 2e-3)):
         np.testing.assert_allclose(getattr(m, name), getattr(res.metrics, name), rtol=rtol, err_msg=name)
     s = res.summary()
-    assert s["n"] == 3 and s["max_steps"] == 0 and s["unstable"] == 0
+    assert s["n"] == 3 and s["max_steps"] == 0 and s["diverged"] == 0
     with pytest.raises(ValueError, match="Pilot.fraction"):
         ej.run_batch(cases, "arc", t_final=T, chunk_size=2, group=ej.Pilot(fraction=0.0))
     with pytest.raises(ValueError, match="Pilot.chunk_size"):

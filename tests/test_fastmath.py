@@ -1,4 +1,4 @@
-"""The vectorizable sin/cos (ehs_jax.fastmath) against the x87 long-double libm."""
+"""The vectorizable sin/cos (ehs_jax.numerics._fastmath) against the x87 long-double libm."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import ehs_jax as ej
-from ehs_jax.fastmath import EXACT_REDUCTION_LIMIT, cos, sin, sincos
+from ehs_jax.numerics._fastmath import EXACT_REDUCTION_LIMIT, cos, sin, sincos
 
 _sincos = jax.jit(sincos)
 

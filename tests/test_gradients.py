@@ -28,7 +28,7 @@ def objective():
     cases = ej.tuning_cases(jax.random.key(3), 2)
     # distinct k2, k3, k4: lambda_V = 2 min(k) has a kink where they tie (the defaults), and a
     # central difference across a kink is no derivative
-    base = ej.replace(ej.default_benchmark().gains, k3=60.0, k4=70.0)
+    base = ej.replace(ej.default_setup().gains, k3=60.0, k4=70.0)
     kw = dict(gains=base, scenario=SMOOTH, loss=LOSS, u_limit=0.01, t_final=T_FINAL, t_settle=T_SETTLE)
     programs = {mode: ej.loss_program(cases, "arc", mode, **kw, **TIGHT) for mode in ej.GRADIENT_MODES}
     fixed = {mode: ej.loss_program(cases, "arc", mode, **kw, **FIXED) for mode in ("primal", "forward")}

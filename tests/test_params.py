@@ -99,3 +99,16 @@ def test_gradients_and_updates_are_not_validated_as_parameters():
     assert g.m == -1.0
     neg = jax.tree_util.tree_map(lambda x: -x, ej.ARCGains())
     assert float(neg.k2) == -50.0
+
+
+def test_plant_with_theta_is_the_inverse_of_theta_from_plant():
+    model = ej.PlantParams()
+    theta = jnp.array([[1 / 55.0, 0.7, 4 * 2.5e8 / 2e-4], [1 / 30.0, -1.0, 4 * 1.5e8 / 2e-4]])
+    batch = jax.tree_util.tree_map(lambda v: jnp.full(2, v), model)
+    plant = ej.plant_with_theta(batch, theta)
+    np.testing.assert_allclose(plant.m, [55.0, 30.0], rtol=1e-14)
+    np.testing.assert_allclose(plant.beta_e, [2.5e8, 1.5e8], rtol=1e-14)
+    np.testing.assert_allclose(ej.theta_from_plant(plant, theta[:, 1]), theta, rtol=1e-14)
+    np.testing.assert_array_equal(plant.Ps, batch.Ps)  # the other fields stay the model's
+    one = ej.plant_with_theta(model, ej.theta_from_plant(ej.replace(model, m=60.0, beta_e=3e8)))
+    assert float(one.m) == pytest.approx(60.0, rel=1e-15) and float(one.beta_e) == pytest.approx(3e8, rel=1e-15)

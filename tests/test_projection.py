@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ehs_jax as ej
+import ehs_jax.controllers
 
 LO, HI, EPS = -1.0, 2.0, 0.25
 
@@ -111,7 +112,7 @@ def test_profile_and_derivatives_are_accurate_to_a_few_ulps_relative():
                    *roots4, *(np.array(roots4) - 2.0 ** -50), *(np.array(roots4) + 1e-9)])
     y0 = np.round(y0 * 2.0 ** 50) / 2.0 ** 50
     exact = _exact_profile_derivatives(4)
-    d_above, d_below, d_excess = [lambda t: proj(HI + t)], [lambda t: proj(LO - t)], [ej.projection.projection_excess]
+    d_above, d_below, d_excess = [lambda t: proj(HI + t)], [lambda t: proj(LO - t)], [ehs_jax.controllers.projection_excess]
     for _ in range(4):
         d_above.append(jax.grad(d_above[-1]))
         d_below.append(jax.grad(d_below[-1]))

@@ -179,3 +179,27 @@ def test_arc_beats_the_comparison_controllers_on_the_default_benchmark():
     # Theorem 1 A's guarantee is on the transient: ARC has the smallest max |e1| of all
     for other in ("drc", "ac", "nominal", "pid"):
         assert m["arc"]["max_e1"] < m[other]["max_e1"], other
+
+
+def test_numerics_as_one_object_equal_the_keywords_and_refuse_both():
+    assert ej.resolve_solver(ej.Adaptive("dopri5", rtol=1e-7, atol=1e-8), t_final=2.0) == \
+        ej.resolve_solver("dopri5", rtol=1e-7, atol=1e-8, t_final=2.0)
+    assert ej.resolve_solver(ej.FixedStep(2e-5, "unrolled"), t_final=2.0) == \
+        ej.resolve_solver("rk4", dt=2e-5, stages="unrolled", t_final=2.0)
+    # the object's own fields are checked as the keywords are
+    with pytest.raises(ValueError, match="rtol"):
+        ej.resolve_solver(ej.Adaptive(rtol=-1.0), t_final=2.0)
+    with pytest.raises(ValueError, match="max_steps"):
+        ej.resolve_solver(ej.Adaptive(dt0=1e-5, max_steps=10), t_final=2.0)
+    for given in (dict(rtol=1e-3), dict(dt=1e-5), dict(max_steps=5)):
+        with pytest.raises(ValueError, match="carries its own numerics"):
+            ej.resolve_solver(ej.FixedStep(2e-5), t_final=2.0, **given)
+
+
+def test_a_fixed_step_object_runs_as_rk4_does(model, gains, bounds):
+    pid = ej.PIDGains()
+    by_name = _sim(model, pid, None, controller="pid")
+    by_object = _sim(model, pid, None, controller="pid", solver=ej.FixedStep(2e-5), dt=None)
+    np.testing.assert_array_equal(by_name.x, by_object.x)
+    np.testing.assert_array_equal(by_name.metrics.rms_e, by_object.metrics.rms_e)
+

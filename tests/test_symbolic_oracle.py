@@ -13,7 +13,7 @@ Tolerance.  Each quantity q must satisfy
     |q_autodiff - q_symbolic| <= 1e-10 |q_symbolic|
 at every state, inside the projection's bands included: near a band's
 outer end (y -> 1) pi' ~ 35 (1 - y)^4 and pi'' ~ (1 - y)^3 are tiny, and
-both sides evaluate them to a few ulps relative (ehs_jax.projection in its
+both sides evaluate them to a few ulps relative (ehs_jax.controllers._projection in its
 factored forms, the oracle in SymPy's factored ones), which
 test_projection_matches_oracle checks directly.
 """
@@ -212,7 +212,7 @@ def _ode_on_symbolic_law(plant, model, gains, bounds, d: float):
     """The matched closed loop (reduced valve, tanh friction, constant d) on the symbolic law.
 
     Integrated coordinates y = (x_L, v, P_L, Q_L, xi, theta_hat (3)).  Q_L
-    replaces x_v for the same reason as in ehs_jax.loop: u, hence x_v', jumps
+    replaces x_v for the same reason as in ehs_jax.simulation._loop: u, hence x_v', jumps
     where x_v changes sign (g3 does), while Q_L' = dQ_L/dx3 x3' + g3 x_v' is
     continuous, so DOP853 keeps its order there.  The reference is x_Ld
     itself (simulate with init_trajectory=False starts the filter at e_d = 0,

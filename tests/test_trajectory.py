@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ehs_jax as ej
+import ehs_jax.controllers
 
 
 def test_initialization_zeroes_z_for_random_states_and_estimates(rng, model, gains, bounds):
@@ -32,7 +33,7 @@ def test_initialization_zeroes_z_for_random_states_and_estimates(rng, model, gai
 
 def test_filter_poles_and_transition():
     pole = 40.0
-    M = ej.trajectory.filter_matrix(pole)
+    M = ehs_jax.controllers.filter_matrix(pole)
     np.testing.assert_allclose(np.poly(np.asarray(M)), [1, 4 * pole, 6 * pole**2, 4 * pole**3, pole**4], rtol=1e-12)
     # planning error decays as the closed form of a 4-fold pole: e_d(t) = exp(-p t) * cubic
     ed0 = jnp.array([1e-3, 0.0, 0.0, 0.0])
@@ -41,4 +42,4 @@ def test_filter_poles_and_transition():
     pt = pole * t
     # expm of this companion matrix (entries from 1 to p^4 = 2.6e6) is good to ~1e-10
     np.testing.assert_allclose(ed_t[0], 1e-3 * np.exp(-pt) * (1 + pt + pt**2 / 2 + pt**3 / 6), rtol=1e-9)
-    np.testing.assert_allclose(ej.trajectory.filter_derivative(ed0, pole), M @ ed0, rtol=1e-14)
+    np.testing.assert_allclose(ehs_jax.controllers.filter_derivative(ed0, pole), M @ ed0, rtol=1e-14)

@@ -160,11 +160,11 @@ def test_gains_json_roundtrip(tmp_path, gains):
         ej.gains_from_dict({"kp": 1.0, "nonsense": 2.0})
 
 
-def test_heldout_summary_counts_unstable_cases():
+def test_heldout_summary_counts_diverged_cases():
     m = ej.CaseMetrics(*(jnp.array([1e-6, 3e-6, 5.0]) for _ in range(len(ej.CaseMetrics._fields) - 1)),
                        status=jnp.array([0, 0, int(ej.Status.DIVERGED)], jnp.int32))
     s = ej.heldout_summary(m)
-    assert s["n_unstable"] == 1 and s["n"] == 3
+    assert s["n_diverged"] == 1 and s["n"] == 3
     # the diverged case's current (5 A) is no maximum of the stable ones
     assert s["mean_rms_e"] == pytest.approx(2e-6) and s["max_u"] == pytest.approx(3e-6)
 
@@ -284,10 +284,10 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert all(t["max_u"] > 1e-9 for t in none.tried)
     assert ej.gains_to_dict(none.gains) == ej.gains_to_dict(res.initial_gains)
     # a baseline's own failures: the start is evaluated first and sets the tolerance
-    start = ej.back_off(res, val, fractions=(1.0,), u_limit=1.0, unstable="start", **kw)
+    start = ej.back_off(res, val, fractions=(1.0,), u_limit=1.0, allow_diverged="start", **kw)
     assert [t["fraction"] for t in start.tried] == [0.0, 1.0] and start.fraction == 1.0
-    with pytest.raises(ValueError, match="unstable"):
-        ej.back_off(res, val, unstable="some", **kw)
+    with pytest.raises(ValueError, match="diverged"):
+        ej.back_off(res, val, allow_diverged="some", **kw)
     # every trial point is recorded; the first is the start
     assert res.trials.shape == (2, len(ravel_pytree(res.params)[0]))
     np.testing.assert_allclose(ravel_pytree(ej.gains_to_dict(res.gains_at(0)))[0],
@@ -297,3 +297,4 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert set(by_step) == {0, 1} and picked.step == min(by_step, key=by_step.get)
     assert ej.gains_to_dict(picked.gains) == ej.gains_to_dict(res.gains_at(picked.step))
     assert ej.select_validated(res, val, n_best=1, u_limit=1e-9, **kw).gains is None
+

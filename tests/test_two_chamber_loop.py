@@ -15,7 +15,7 @@ import pytest
 
 import ehs_jax as ej
 
-SETUP = ej.default_benchmark()
+SETUP = ej.default_setup()
 TIGHT = dict(rtol=1e-9, atol=1e-9)
 # the reduction's assumptions: no air, no external leakage (it moves the mean pressure), and a
 # laminar region far below any port's pressure drop

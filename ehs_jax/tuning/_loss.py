@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
-from ..controller import resolve_controller
-from ..solution import CaseMetrics
+from ..controllers._laws import resolve_controller
+from ..simulation import CaseMetrics
 
 __all__ = ["TuneLoss", "PeakScreen"]
-
-Array = Any
 
 
 def _check_pressure_limit(owner: str, limit) -> None:
@@ -79,7 +79,7 @@ class TuneLoss(NamedTuple):
             raise ValueError(f"TuneLoss.bound applies to the ARC family only (laws with Theorem 1's bound); "
                              f"{law.name!r} has none")
 
-    def reduce(self, rms_e: Array) -> Array:
+    def reduce(self, rms_e: ArrayLike) -> Array:
         """R(rms_e) over the case axis."""
         if self.reduction == "mean":
             return jnp.mean(rms_e)

@@ -2,25 +2,27 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
+from jax import Array
+from jax.sharding import Mesh
 
-from ..batch import Scenario, _batch_on, _run_case, prepare_batch
-from ..benchmark import Benchmark, default_benchmark
-from ..cases import Cases, case_count
-from ..controller import resolve_controller
+from ..studies._batch import Scenario, batch_on, counted_current, prepare_batch, run_case
+from ..studies._setup import Setup, default_setup
+from ..studies._cases import Cases, case_count
+from ..controllers._laws import resolve_controller
 from ..devices import case_sharding, per_device, place, replicate
-from ..solution import CaseMetrics
-from ..solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
-from ._loss import TuneLoss
+from ..params import ARCGains, PIDGains
+from ..simulation import CaseMetrics
+from ..simulation._loop import Static, Traced
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
+from ._loss import PeakScreen, TuneLoss
 from ._space import TUNING, GainSpace, gain_space
 
 __all__ = ["GRADIENT_MODES", "REVERSE_FROM_CASES", "resolve_gradient", "LossProgram", "loss_program"]
-
-Array = Any
 
 
 def _decode(space: GainSpace, base, flat):
@@ -29,7 +31,7 @@ def _decode(space: GainSpace, base, flat):
     return space.decode(unravel(flat), base)
 
 
-def _loss_fn(st, init, space: GainSpace, loss, mesh, dyn, base, flat, cases: Cases):
+def _loss_fn(static, init_trajectory, space: GainSpace, loss, mesh, traced, base, flat, cases: Cases):
     """The loss at flat parameters over a batch, and (terms, number of DIVERGED cases).
 
     loss: a :class:`TuneLoss` or :class:`PeakScreen` (anything whose
@@ -44,16 +46,16 @@ def _loss_fn(st, init, space: GainSpace, loss, mesh, dyn, base, flat, cases: Cas
     copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
 
     def run(d, b, c, f):
-        return jax.vmap(lambda cc, ff: _run_case(st, init, d._replace(gains=_decode(space, b, ff)), cc)[0])(c, f)
+        return jax.vmap(lambda cc, ff: run_case(static, init_trajectory, d._replace(gains=_decode(space, b, ff)), cc)[0])(c, f)
 
-    metrics = per_device(run, mesh, shared=2)(dyn, base, cases, copies)
-    terms = loss.terms(metrics, gains, base, dyn.u_limit)
+    metrics = per_device(run, mesh, shared=2)(traced, base, cases, copies)
+    terms = loss.terms(metrics, gains, base, traced.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(metrics.failed.astype(jnp.int32))
     return terms["total"], (terms, n_diverged)
 
 
-def _value_and_grad_impl(st, init, space, loss, gradient, mesh, dyn, base, flat, cases):
+def _value_and_grad_impl(static, init_trajectory, space, loss, gradient, mesh, traced, base, flat, cases):
     """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode; no gradient (None) for "primal".
 
     Reverse mode leaves the cases to XLA's automatic partitioning: diffrax's
@@ -62,7 +64,7 @@ def _value_and_grad_impl(st, init, space, loss, gradient, mesh, dyn, base, flat,
     step in lockstep.
     """
     split = None if gradient == "reverse" else mesh
-    fn = lambda f: _loss_fn(st, init, space, loss, split, dyn, base, f, cases)  # noqa: E731
+    fn = lambda f: _loss_fn(static, init_trajectory, space, loss, split, traced, base, f, cases)  # noqa: E731
     if gradient == "primal":
         value, aux = fn(flat)
         return value, None, aux
@@ -78,9 +80,9 @@ def _value_and_grad_impl(st, init, space, loss, gradient, mesh, dyn, base, flat,
 _value_and_grad = jax.jit(_value_and_grad_impl, static_argnums=(0, 1, 2, 3, 4, 5))
 
 
-def _screen_impl(st, init, space: GainSpace, mesh, dyn, base, flat, cases: Cases) -> CaseMetrics:
+def _screen_impl(static, init_trajectory, space: GainSpace, mesh, traced, base, flat, cases: Cases) -> CaseMetrics:
     """Every case's metrics at flat parameters: :class:`PeakScreen`'s primal pass."""
-    return _batch_on(st, init, mesh, dyn._replace(gains=_decode(space, base, flat)), cases)[0]
+    return batch_on(static, init_trajectory, mesh, traced._replace(gains=_decode(space, base, flat)), cases)[0]
 
 
 _screen = jax.jit(_screen_impl, static_argnums=(0, 1, 2, 3))
@@ -118,25 +120,25 @@ class LossProgram(NamedTuple):
     compilation per configuration (loop, space, loss, mode) and batch shape.
     """
 
-    st: Any           # the loop's static configuration
-    init: bool        # trajectory initialization
+    static: Static           # the loop's static configuration
+    init_trajectory: bool    # trajectory initialization
     space: GainSpace
-    loss: Any         # TuneLoss or PeakScreen
-    mode: str         # "primal", "forward" or "reverse"
-    mesh: Any         # the devices the cases are split over (a jax.sharding.Mesh)
-    dyn: Any          # the loop's traced inputs
-    base: Any         # the base gains (those at flat0; the fields outside the space stay these)
+    loss: TuneLoss | PeakScreen
+    mode: str                # "primal", "forward" or "reverse"
+    mesh: Mesh | None        # the devices the cases are split over
+    traced: Traced           # the loop's traced inputs
+    base: ARCGains | PIDGains  # the base gains (those at flat0; the fields outside the space stay these)
     flat0: Array
     unravel: Callable
 
     def _placed(self, flat, cases) -> tuple:
-        """(the mesh of the devices that divide this batch, (dyn, base, flat) replicated there, the cases split)."""
+        """(the mesh of the devices that divide this batch, (traced, base, flat) replicated there, the cases split)."""
         sharding = case_sharding(case_count(cases), self.mesh)
-        return sharding.mesh, replicate((self.dyn, self.base, flat), sharding.mesh), place(cases, sharding)
+        return sharding.mesh, replicate((self.traced, self.base, flat), sharding.mesh), place(cases, sharding)
 
     def _call(self, program, flat, cases):
-        mesh, (dyn, base, flat), cases = self._placed(flat, cases)
-        return program(self.st, self.init, self.space, self.loss, self.mode, mesh, dyn, base, flat, cases)
+        mesh, (traced, base, flat), cases = self._placed(flat, cases)
+        return program(self.static, self.init_trajectory, self.space, self.loss, self.mode, mesh, traced, base, flat, cases)
 
     def __call__(self, flat, cases):
         return self._call(_value_and_grad, flat, cases)
@@ -146,15 +148,15 @@ class LossProgram(NamedTuple):
 
     def metrics(self, flat, cases) -> CaseMetrics:
         """Every case's metrics at flat, for a batch of any size (split over the devices that divide it)."""
-        mesh, (dyn, base, flat), cases = self._placed(flat, cases)
-        return _screen(self.st, self.init, self.space, mesh, dyn, base, flat, cases)
+        mesh, (traced, base, flat), cases = self._placed(flat, cases)
+        return _screen(self.static, self.init_trajectory, self.space, mesh, traced, base, flat, cases)
 
 
 def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains=None,
-                 setup: Benchmark | None = None, scenario: Scenario = TUNING, space: GainSpace | None = None,
+                 setup: Setup | None = None, scenario: Scenario = TUNING, space: GainSpace | None = None,
                  loss: TuneLoss = TuneLoss(), t_final: float | None = None, solver=DEFAULT_SOLVER,
                  rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-                 max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float = 0.03,
+                 max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None,
                  stages: str = "scan", devices=None) -> LossProgram:
     """The tuning loss over batches shaped like ``cases``, or its gradient: what each :func:`tune` step runs.
 
@@ -174,7 +176,8 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
     """
     if mode not in GRADIENT_MODES:
         raise ValueError(f"mode must be one of {GRADIENT_MODES}, got {mode!r}")
-    setup = default_benchmark() if setup is None else setup
+    setup = default_setup() if setup is None else setup
+    u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space
     law, _ = resolve_controller(controller)
     if space.law != law:
@@ -184,10 +187,10 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
     space.check(base)
     # sparse partials (prepare_batch's default) in both modes: reverse mode through them is
     # also cheaper than through the dense ones (docs/history.md)
-    st, init, dyn = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
+    static, init_trajectory, traced = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                                   adjoint="reverse" if mode == "reverse" else "forward", t_settle=t_settle,
                                   u_limit=u_limit, checkpoint=mode == "reverse", check_dt=False, stages=stages)
     flat0, unravel = ravel_pytree(space.encode(base))
     mesh = case_sharding(case_count(cases), devices).mesh
-    return LossProgram(st, init, space, loss, mode, mesh, dyn, base, flat0, unravel)
+    return LossProgram(static, init_trajectory, space, loss, mode, mesh, traced, base, flat0, unravel)

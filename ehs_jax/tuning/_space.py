@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
-from ..batch import Scenario
-from ..cases import Cases, sample_cases
-from ..controller import Controller, resolve_controller
-from ..loop import _with_fields
+from ..studies._batch import Scenario
+from ..cylinder import CylinderParams
+from ..studies._cases import Cases, CylinderSpreads, Spreads, sample_cases
+from ..controllers._laws import Controller, resolve_controller
+from ..params import Bounds, PlantParams, with_fields
 
 __all__ = ["TUNING", "tuning_cases", "GainSpace", "gain_space"]
-
-Array = Any
 
 
 TUNING = Scenario("tuning")
@@ -25,15 +24,19 @@ control, no clipping, so that |u| <= u_max is a property of the gains,
 penalized in the loss and checked on held-out cases, not of a clip)."""
 
 
-def tuning_cases(key: Array, n: int, *, amplitude: float = 1.4, band=(2.0, 20.0), **kw) -> Cases:
+def tuning_cases(key: ArrayLike, n: int, *, amplitude: float = 1.4, band=(2.0, 20.0),
+                 model: PlantParams | None = None, bounds: Bounds | None = None, spreads: Spreads = Spreads(),
+                 cylinder: CylinderParams | None = None,
+                 cylinder_spreads: CylinderSpreads = CylinderSpreads()) -> Cases:
     """The tuning benchmark's cases: theta uniform over Omega_theta, d = d_n + a sin(w t + phi).
 
     a uniform in [0, amplitude) [m/s^2], w uniform in ``band`` [rad/s], phi
-    uniform; the plant starts at rest with theta_hat(0) the model's.  Other
-    keywords go to :func:`~ehs_jax.sample_cases`.
+    uniform; the plant starts at rest with theta_hat(0) the model's.  model,
+    bounds, spreads, cylinder and cylinder_spreads as in :func:`~ehs_jax.sample_cases`.
     """
-    kw = {"x0_spread": (0.0, 0.0, 0.0, 0.0), "theta_hat0": "nominal", **kw}
-    return sample_cases(key, n, disturbance="sinusoid", n_tones=1, amplitude=amplitude, band=band, **kw)
+    return sample_cases(key, n, disturbance="sinusoid", n_tones=1, amplitude=amplitude, band=band,
+                        x0_spread=(0.0, 0.0, 0.0, 0.0), theta_hat0="nominal", model=model, bounds=bounds,
+                        spreads=spreads, cylinder=cylinder, cylinder_spreads=cylinder_spreads)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +74,7 @@ class GainSpace:
         """``base`` with the tuned fields replaced by those of p (traceable, no validation)."""
         changes = {name: (jnp.exp(p[name]) if log else p[name]) * jnp.asarray(scale)
                    for name, scale, log in self.specs}
-        return _with_fields(base, **changes)
+        return with_fields(base, **changes)
 
     def project(self, p: dict) -> dict:
         """Linear parameters clipped to p >= 0 (the gains they encode are nonnegative)."""

@@ -12,23 +12,23 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
+from jax import Array
+from jax.typing import ArrayLike
 
 from .._progress import progress_bar
-from ..batch import Scenario
-from ..benchmark import Benchmark, default_benchmark
-from ..cases import Cases
+from ..studies._batch import Scenario, counted_current
+from ..studies._setup import Setup, default_setup
+from ..studies._cases import Cases
 from ..devices import fetch
 from ..distributed import is_main
 from ..io import atomic_path
-from ..solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from ._gains_io import gains_to_dict
 from ._loss import PeakScreen, TuneLoss
 from ._program import _decode, loss_program, resolve_gradient
 from ._space import TUNING, GainSpace, gain_space, tuning_cases
 
 __all__ = ["TuneResult", "tune"]
-
-Array = Any
 
 
 class TuneResult(NamedTuple):
@@ -154,14 +154,14 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
         raise ValueError(f"gradient must be 'auto', 'forward' or 'reverse', got {gradient!r}")
 
 
-def tune(key: Array, controller="arc", *, gains=None, setup: Benchmark | None = None,
+def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
          max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, solver=DEFAULT_SOLVER,
          rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-         max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float = 0.03, devices=None,
+         max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
          progress: bool = True) -> TuneResult:
     """Tune controller gains by gradient descent on a batch loss over uncertain plants.
@@ -181,7 +181,9 @@ def tune(key: Array, controller="arc", *, gains=None, setup: Benchmark | None = 
       n_steps: gradient evaluations (accepted or rejected).
       sampler: (key, n) -> :class:`~ehs_jax.Cases`; default :func:`tuning_cases`.
       space: :class:`GainSpace` (default :func:`gain_space` of the controller).
-      loss: :class:`TuneLoss`.  u_limit: the valve's current range [A].
+      loss: :class:`TuneLoss`.
+      u_limit: the valve current [A] the loss' current terms are scaled by
+        (default :func:`~ehs_jax.counted_current`: the scenario's u_max, else the setup's).
       screen: a :class:`PeakScreen` adds the worst start-up current peaks of
         many more cases per step to the loss (default None: off).
       learning_rate, lr_decay, clip_norm: of the default optimizer,
@@ -217,7 +219,8 @@ def tune(key: Array, controller="arc", *, gains=None, setup: Benchmark | None = 
     _check(n_steps, batch_size, gradient, checkpoint_every)
     if not isinstance(max_diverged, int) or max_diverged < 0:
         raise ValueError(f"max_diverged must be an int >= 0, got {max_diverged!r}")
-    setup = default_benchmark() if setup is None else setup
+    setup = default_setup() if setup is None else setup
+    u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space
     if screen is not None:
         if not isinstance(screen, PeakScreen):

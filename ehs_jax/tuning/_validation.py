@@ -8,11 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..batch import MATCHED, Scenario, run_batch, summarize
-from ..benchmark import Benchmark
-from ..cases import Cases
-from ..solution import CaseMetrics
-from ..solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
+from ..studies._batch import MATCHED, Scenario, counted_current, run_batch, summarize
+from ..studies._setup import Setup, default_setup
+from ..studies._cases import Cases
+from ..simulation import CaseMetrics
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from ._train import TuneResult
 
 __all__ = ["heldout_summary", "Validation", "back_off", "select_validated"]
@@ -20,11 +20,11 @@ __all__ = ["heldout_summary", "Validation", "back_off", "select_validated"]
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
     """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / stall pressure, CaseMetrics) over the cases
-    that reached t_final (None if none); n_unstable (DIVERGED), n_max_steps (stopped by the integrator's
+    that reached t_final (None if none); n_diverged (DIVERGED), n_max_steps (stopped by the integrator's
     step budget), n_failed (every case that did not reach t_final), n."""
     s = summarize(metrics)
     return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
-            "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_unstable": s["unstable"],
+            "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_diverged": s["diverged"],
             "n_max_steps": s["max_steps"], "n_failed": int(np.sum(np.asarray(metrics.failed))), "n": s["n"]}
 
 
@@ -44,7 +44,7 @@ class Validation(NamedTuple):
 class _Run(NamedTuple):
     """How a validation batch is run: :func:`~ehs_jax.run_batch`'s options."""
 
-    setup: Benchmark | None
+    setup: Setup | None
     scenario: Scenario
     t_final: float | None
     t_settle: float | None
@@ -56,10 +56,11 @@ class _Run(NamedTuple):
     progress: bool
 
 
-def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str, run: _Run):
+def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_diverged: str, run: _Run):
     """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
-    if unstable not in ("none", "start"):
-        raise ValueError(f"unstable must be 'none' or 'start', got {unstable!r}")
+    u_limit = counted_current(u_limit, scenario=run.scenario, setup=default_setup() if run.setup is None else run.setup)
+    if allow_diverged not in ("none", "start"):
+        raise ValueError(f"allow_diverged must be 'none' or 'start', got {allow_diverged!r}")
     controller = result.controller
     tried = []
 
@@ -68,7 +69,7 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str
         tried.append({**label, **heldout_summary(res.metrics)})
         return tried[-1]
 
-    allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if unstable == "start" else 0
+    allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if allow_diverged == "start" else 0
 
     def holds(summary):
         return summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
@@ -77,7 +78,7 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float, unstable: str
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
-             u_limit: float = 0.03, unstable: str = "none", setup: Benchmark | None = None,
+             u_limit: float | None = None, allow_diverged: str = "none", setup: Setup | None = None,
              scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
              solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
              max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
@@ -87,15 +88,16 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     make too stiff for dt.  For each fraction s (largest first) this runs
     ``cases`` (a validation batch disjoint from any held-out one) with the
     gains at p0 + s (p - p0) in the tuning space and returns the first with no
-    DIVERGED case and max |u| <= u_limit.  ``fraction`` is None (and ``gains``
-    the starting gains) if none qualifies.  ``unstable="start"`` tolerates as
+    DIVERGED case and max |u| <= u_limit (default
+    :func:`~ehs_jax.counted_current`).  ``fraction`` is None (and ``gains``
+    the starting gains) if none qualifies.  ``allow_diverged="start"`` tolerates as
     many DIVERGED validation cases as the starting gains have (a baseline
     that already fails on some plants), evaluated first and listed in
     ``tried`` as fraction 0.  setup, scenario, t_final, t_settle, the numerics
     and progress: how the batch runs, as in :func:`~ehs_jax.run_batch`.
     """
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run)
+    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, run)
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
     for s in fractions:
@@ -105,8 +107,8 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     return Validation(base, None, tried)
 
 
-def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float = 0.03,
-                     unstable: str = "none", setup: Benchmark | None = None, scenario: Scenario = MATCHED,
+def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float | None = None,
+                     allow_diverged: str = "none", setup: Setup | None = None, scenario: Scenario = MATCHED,
                      t_final: float | None = None, t_settle: float | None = None, solver=DEFAULT_SOLVER,
                      rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
                      max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
@@ -124,7 +126,7 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
     if not isinstance(n_best, int) or n_best < 1:
         raise ValueError(f"n_best must be a positive int, got {n_best!r}")
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, unstable, run)
+    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, run)
     accepted = np.flatnonzero(result.accepted)
     order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
     steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))

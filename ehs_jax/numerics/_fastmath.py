@@ -23,14 +23,13 @@ to any order.
 
 from __future__ import annotations
 
-from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
 
 __all__ = ["sincos", "sin", "cos", "EXACT_REDUCTION_LIMIT"]
-
-Array = Any
 
 EXACT_REDUCTION_LIMIT = 3.2e6
 """|x| [rad] below which the argument reduction is exact (k = round(2x/pi) < 2^21)."""
@@ -47,7 +46,7 @@ _COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.4801587289476
         -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
 
 
-def _polyval(coef, y: Array) -> Array:
+def _polyval(coef, y: ArrayLike) -> Array:
     """sum_i coef[i] y^i by Horner's rule (coefficients in ascending order), with the shape of y."""
     out = jnp.full_like(y, coef[-1])
     for c in reversed(coef[:-1]):
@@ -55,7 +54,7 @@ def _polyval(coef, y: Array) -> Array:
     return out
 
 
-def _kernels(r: Array, tail: Array) -> tuple[Array, Array]:
+def _kernels(r: ArrayLike, tail: ArrayLike) -> tuple[Array, Array]:
     """sin, cos of r + tail for |r| <= pi/4, |tail| <= ulp(r) (fdlibm's __kernel_sin, __kernel_cos)."""
     z = r * r
     v = z * r
@@ -67,7 +66,7 @@ def _kernels(r: Array, tail: Array) -> tuple[Array, Array]:
     return s, c
 
 
-def _sincos_f64(x: Array) -> tuple[Array, Array]:
+def _sincos_f64(x: ArrayLike) -> tuple[Array, Array]:
     k = jnp.round(x * _TWO_OVER_PI)
     # x - k pi/2 as r + tail (fdlibm's __ieee754_rem_pio2, second iteration):
     # t and w exact, then the rounding error of t - w carried in the tail
@@ -88,7 +87,7 @@ def _sincos_f64(x: Array) -> tuple[Array, Array]:
 
 
 @jax.custom_jvp
-def sincos(x: Array) -> tuple[Array, Array]:
+def sincos(x: ArrayLike) -> tuple[Array, Array]:
     """(sin x, cos x) elementwise, any shape; x in radians.  See the module docstring for accuracy."""
     x = jnp.asarray(x)
     if x.dtype != jnp.float64:
@@ -103,12 +102,12 @@ def _sincos_jvp(primals, tangents):
     return (s, c), (c * dx, -s * dx)
 
 
-def sin(x: Array) -> Array:
+def sin(x: ArrayLike) -> Array:
     """sin x, elementwise (:func:`sincos`; the unused cos is removed by XLA)."""
     return sincos(x)[0]
 
 
-def cos(x: Array) -> Array:
+def cos(x: ArrayLike) -> Array:
     """cos x, elementwise (:func:`sincos`)."""
     return sincos(x)[1]
 

@@ -21,17 +21,16 @@ from __future__ import annotations
 
 import functools
 from fractions import Fraction
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
-from .fastmath import _polyval
+from ..numerics._fastmath import _polyval
 
 __all__ = ["smooth_projection", "projection_excess"]
-
-Array = Any
 
 
 # E(y) = S(y)/2 = integral_0^y (1 - s(r)) dr = y - 7 y^5 + 14 y^6 - 10 y^7 + 5/2 y^8 on [0, 1]
@@ -154,7 +153,7 @@ def _profile_derivative(k: int):
     form = _FORMS[k]
 
     @jax.custom_jvp
-    def profile(y: Array) -> Array:
+    def profile(y: ArrayLike) -> Array:
         # where, not jnp.clip: clip's derivative rule splits ties with extra selects
         value = _evaluate(k, form, jnp.where(y > 1.0, 1.0, y), _polyval, _opaque)
         return value if k == 0 else jnp.where(y > 1.0, 0.0, value)
@@ -172,17 +171,17 @@ def _profile_derivative(k: int):
 _PROFILE = [_profile_derivative(k) for k in range(_E.degree() + 1)]  # read by the rules at trace time
 
 
-def _excess(y: Array) -> Array:
+def _excess(y: ArrayLike) -> Array:
     """S(y)/2 = integral_0^min(y,1) (1 - s(r)) dr for y >= 0; equals 1/2 for y >= 1."""
     return _PROFILE[0](y)
 
 
-def projection_excess(y: Array) -> Array:
+def projection_excess(y: ArrayLike) -> Array:
     """The profile S(y) in [0, 1] used beyond each bound (y >= 0 in units of 2 eps; 0 below)."""
     return 2.0 * _excess(jnp.where(y < 0.0, 0.0, y))
 
 
-def smooth_projection(theta_hat: Array, theta_min: Array, theta_max: Array, eps_theta: Array) -> Array:
+def smooth_projection(theta_hat: ArrayLike, theta_min: ArrayLike, theta_max: ArrayLike, eps_theta: ArrayLike) -> Array:
     """Project theta_hat (..., 3) smoothly into [theta_min - eps, theta_max + eps].
 
     All arguments broadcast; units are those of theta.  Identity inside

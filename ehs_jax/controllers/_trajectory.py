@@ -12,47 +12,46 @@ chooses e_d(0) so that e1(0) = z2(0) = z3(0) = z4(0) = 0, hence V4(0) = 0.
 
 from __future__ import annotations
 
-from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
 
-from .params import Bounds, PlantParams
-from .plant import friction, load_flow
-from .projection import smooth_projection
+from ..params import Bounds, PlantParams
+from ..plant import friction, load_flow
+from ._projection import smooth_projection
 
 __all__ = ["filter_coefficients", "filter_matrix", "filter_derivative", "reference_with_filter",
            "initial_planning_error"]
 
-Array = Any
 
-
-def filter_coefficients(pole: Array) -> Array:
+def filter_coefficients(pole: ArrayLike) -> Array:
     """(beta1, beta2, beta3, beta4) of G_d(s) = (s + pole)^4, pole in rad/s."""
     return jnp.stack([4.0 * pole, 6.0 * pole**2, 4.0 * pole**3, pole**4])
 
 
-def filter_matrix(pole: Array) -> Array:
+def filter_matrix(pole: ArrayLike) -> Array:
     """(4, 4) companion matrix M with e_d' = M e_d."""
     beta = filter_coefficients(pole)
     top = jnp.eye(4, k=1, dtype=beta.dtype)[:3]
     return jnp.concatenate([top, -beta[::-1][None]], axis=0)
 
 
-def filter_derivative(ed: Array, pole: Array) -> Array:
+def filter_derivative(ed: ArrayLike, pole: ArrayLike) -> Array:
     """d/dt of the planning-error state e_d (4,)."""
     beta = filter_coefficients(pole)
     e4 = -(beta[0] * ed[3] + beta[1] * ed[2] + beta[2] * ed[1] + beta[3] * ed[0])
     return jnp.concatenate([ed[1:], e4[None]])
 
 
-def reference_with_filter(ref_t: Array, ed: Array, pole: Array) -> Array:
+def reference_with_filter(ref_t: ArrayLike, ed: ArrayLike, pole: ArrayLike) -> Array:
     """r = (x1d, ..., x1d'''') (5,) from x_Ld derivatives ref_t (5,) and e_d (4,)."""
     e4 = filter_derivative(ed, pole)[3]
     return ref_t + jnp.concatenate([ed, e4[None]])
 
 
-def initial_planning_error(x0: Array, theta_hat0: Array, ref0: Array, p_model: PlantParams, b: Bounds) -> Array:
+def initial_planning_error(x0: ArrayLike, theta_hat0: ArrayLike, ref0: ArrayLike, p_model: PlantParams, b: Bounds) -> Array:
     """e_d(0) (4,) of Lemma 4, eq. (53), with the design notes' reading.
 
     x1d(0) = x1(0), x1d'(0) = x2(0), x1d''(0) = x2_hat'(0),

@@ -11,7 +11,7 @@ never the name:
   under PI step-size control.  ``dt`` is the initial step (None: diffrax's
   estimate); the error of each step is measured component-wise against
   ``atol * scale + rtol * |y|``, with ``scale`` each state component's
-  typical magnitude (:data:`~ehs_jax.adaptive.STATE_SCALES`), so one
+  typical magnitude (:data:`~ehs_jax.STATE_SCALES`), so one
   tolerance fits the 16 decades of the SI state.
 * :class:`FixedStep` -- classical RK4 at the fixed step ``dt`` ("rk4"), the
   first version's engine: it reproduces that version's results to round-off,
@@ -20,6 +20,7 @@ never the name:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,7 +50,7 @@ ADJOINTS = ("reverse", "forward")
 reverse mode, memory O(log max_steps) states per case) or "forward"
 (``jax.jvp``/``jacfwd``, one tangent per input).  Each supports only its own mode."""
 
-from .integrators import STAGES  # noqa: E402  (the RK4 stage layouts)
+from ._integrators import STAGES  # noqa: E402  (the RK4 stage layouts)
 
 
 def _diffrax_solver(name: str):
@@ -142,11 +143,32 @@ def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, 
                    control_dt: float | None = None) -> Adaptive | FixedStep:
     """Check the numerics of a run and return its strategy.
 
+    ``solver`` is a name of :data:`SOLVERS`, a diffrax adaptive solver
+    instance (with rtol, atol, dt, max_steps, stages as given), or the
+    numerics as one object: an :class:`Adaptive` or a :class:`FixedStep`,
+    which carries its own tolerances, steps and budget (then rtol, atol, dt
+    and max_steps must be left at their defaults; the adjoint is the
+    caller's, which knows how the run is differentiated).
+
     Raises ValueError for an unknown solver, rtol or atol <= 0, an "rk4"
     without a dt, an rk4 dt that does not divide the horizon (checked by the
-    caller), or an adaptive step budget that cannot cover the horizon at the
-    initial step dt.
+    caller), an adaptive step budget that cannot cover the horizon at the
+    initial step dt, or numerics given both as an object and as keywords.
     """
+    if isinstance(solver, (Adaptive, FixedStep)):
+        given = [name for name, value, default in (("rtol", rtol, DEFAULT_RTOL), ("atol", atol, DEFAULT_ATOL),
+                                                   ("dt", dt, None), ("max_steps", max_steps, DEFAULT_MAX_STEPS))
+                 if value != default]
+        if given:
+            raise ValueError(f"solver={solver!r} carries its own numerics: leave {', '.join(given)} at their "
+                             "defaults, or pass the solver by name")
+        if isinstance(solver, FixedStep):
+            return resolve_solver("rk4", dt=solver.dt, t_final=t_final, stages=solver.stages)
+        # the default initial step is grown from, not a step the budget must cover
+        first = None if solver.dt0 == DEFAULT_DT0 else solver.dt0
+        resolved = resolve_solver(solver.method, rtol=solver.rtol, atol=solver.atol, dt=first,
+                                  max_steps=solver.max_steps, t_final=t_final, adjoint=adjoint, control_dt=control_dt)
+        return dataclasses.replace(resolved, pcoeff=float(solver.pcoeff), icoeff=float(solver.icoeff))
     if isinstance(solver, str):
         name = solver.lower()
         if name not in SOLVERS:

@@ -20,27 +20,30 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import _tree
-from ._progress import progress_bar
-from .benchmark import Benchmark, default_benchmark
-from .cases import Cases, case_count
-from .devices import fetch, place, per_device
-from .grouping import Pilot
-from .cylinder import CylinderParams, check_cylinder
-from .loop import PLANTS, _Dyn, _Record, _Static, physical_x0
-from .simulation import CaseMetrics, Solution, Status, _prepare, _run, _solution, resolve_controller
-from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep, fixed_step_dt
+from .. import _tree
+from .._progress import progress_bar
+from ._setup import Setup, default_setup
+from ._cases import Cases, case_count
+from ..devices import fetch, place, per_device
+from ._grouping import Pilot
+from ..cylinder import CylinderParams, check_cylinder
+from ..params import VALVE_CURRENT_LIMIT
+from ..simulation._loop import PLANTS, Record, Static, Traced, physical_x0
+from ..controllers._laws import resolve_controller
+from ..simulation import CaseMetrics, Solution, Status
+from ..simulation._problem import prepare
+from ..simulation._simulate import run, solution
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep, fixed_step_dt
 
-__all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS"]
-
-Array = Any
+__all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS",
+           "counted_current", "prepare_batch"]
 
 UNROLL_CASE_STEPS = 5e7
 """Batch size x plant steps from which ``run_batch(stages="auto")`` unrolls the
@@ -86,11 +89,24 @@ class Scenario(NamedTuple):
 MATCHED = Scenario()
 """The paper's assumptions: reduced valve, continuous control, bounded d~
 (the true plant's Stribeck friction within delta_d of the controller's model)."""
-REALISTIC = Scenario("realistic", valve="full", plant_friction="stribeck", u_max=0.03, control_dt=5e-4,
+REALISTIC = Scenario("realistic", valve="full", plant_friction="stribeck", u_max=VALVE_CURRENT_LIMIT, control_dt=5e-4,
                      position_noise=1e-6, pressure_noise=7e3, plant="two-chamber")
 """The two-chamber cylinder with the full-order valve, Stribeck friction,
 |u| <= 30 mA, 2 kHz ZOH control, 1 um RMS position noise and 0.1 % of
 Ps = 7 kPa RMS pressure noise."""
+
+
+def counted_current(u_limit: float | None, *, scenario: Scenario, setup: Setup) -> float:
+    """The current [A] a study counts against: u_limit if given, else the scenario's clip u_max, else the setup's.
+
+    One rule for every batched entry point (:func:`run_batch`, :func:`~ehs_jax.tune`,
+    :func:`~ehs_jax.loss_program`, the validation of tuned gains): what
+    ``sat_frac`` and ``u_excess`` count, what the tuning loss' current terms
+    are scaled by, and what validated gains must not exceed.
+    """
+    if u_limit is not None:
+        return float(u_limit)
+    return float(scenario.u_max) if scenario.u_max is not None else float(setup.u_limit)
 
 
 class BatchResult(NamedTuple):
@@ -116,7 +132,7 @@ class BatchResult(NamedTuple):
         return int(self.metrics.status.shape[0])
 
     @property
-    def unstable(self) -> np.ndarray:
+    def diverged(self) -> np.ndarray:
         """(n,) bool: the case diverged (Status.DIVERGED)."""
         return np.asarray(self.metrics.diverged)
 
@@ -139,7 +155,7 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
     """{metric: {p50, p95, max, mean}} over the cases that reached t_final, plus the case counts.
 
     Cases that did not reach t_final are excluded from the statistics (their
-    metrics describe a run cut short) and counted: ``unstable`` (DIVERGED:
+    metrics describe a run cut short) and counted: ``diverged`` (DIVERGED:
     the closed loop), ``max_steps`` and ``step_failed`` (the integrator).
     ``force_limited`` counts cases whose |P_L| reached the stall pressure
     (:attr:`Status.FORCE_LIMITED`, a saturated actuator, not an unstable loop).  Non-finite
@@ -150,38 +166,43 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
     out = {name: _percentiles(np.asarray(getattr(metrics, name), dtype=float)[complete], percentiles)
            for name in CaseMetrics._fields if name != "status"}
     bit = lambda flag: int(np.sum((status & int(flag)) != 0))  # noqa: E731
-    out.update(n=int(status.size), unstable=bit(Status.DIVERGED), max_steps=bit(Status.MAX_STEPS),
+    out.update(n=int(status.size), diverged=bit(Status.DIVERGED), max_steps=bit(Status.MAX_STEPS),
                step_failed=bit(Status.STEP_FAILED), force_limited=bit(Status.FORCE_LIMITED))
     return out
 
 
-def _case_dyn(st: _Static, dyn: _Dyn, case: Cases) -> _Dyn:
-    """The traced inputs of one case: the shared ones of dyn with the case's own."""
-    cylinder = case.cylinder if st.plant == "two-chamber" else None
-    x0 = physical_x0(jnp.asarray(case.x0, dyn.x0.dtype), st, case.plant, cylinder)
-    return dyn._replace(plant=case.plant, cylinder=cylinder, dist=_tree.partition(case.disturbance)[0], x0=x0,
+def case_traced(static: Static, traced: Traced, case: Cases) -> Traced:
+    """The traced inputs of one case: the shared ones of traced with the case's own."""
+    cylinder = case.cylinder if static.plant == "two-chamber" else None
+    x0 = physical_x0(jnp.asarray(case.x0, traced.x0.dtype), static, case.plant, cylinder)
+    return traced._replace(plant=case.plant, cylinder=cylinder, dist=_tree.partition(case.disturbance)[0], x0=x0,
                         theta_hat0=case.theta_hat0, beta_drift=case.beta_drift,
-                        noise_key=case.noise_key if st.noisy else None)
+                        noise_key=case.noise_key if static.noisy else None)
 
 
-def _run_case(st: _Static, init: bool, dyn: _Dyn, case: Cases):
-    """(CaseMetrics, kept record) of one case (no leading axis): what every batched path vmaps."""
-    return _run(st, init, _case_dyn(st, dyn, case))
+def run_case(static: Static, init_trajectory: bool, traced: Traced, case: Cases):
+    """(CaseMetrics, kept record or None) of one case of a prepared batch: what every batched path vmaps.
+
+    ``case`` is one case of :class:`~ehs_jax.Cases` (no leading axis).
+    """
+    return run(static, init_trajectory, case_traced(static, traced, case))
 
 
-def _batch_impl(st: _Static, init: bool, dyn: _Dyn, cases: Cases):
-    return jax.vmap(lambda c: _run_case(st, init, dyn, c))(cases)
+def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):
+    return jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
 
 
-def _batch_on(st: _Static, init: bool, mesh: Mesh | None, dyn: _Dyn, cases: Cases):
-    """:func:`_batch_impl` with the cases split over mesh's devices, one program each (:func:`per_device`)."""
-    return per_device(functools.partial(_batch_impl, st, init), mesh, shared=1)(dyn, cases)
+def batch_on(static: Static, init_trajectory: bool, mesh: Mesh | None, traced: Traced, cases: Cases):
+    """:func:`batch_impl` with the cases split over mesh's devices, one program each (:func:`per_device`)."""
+    return per_device(functools.partial(batch_impl, static, init_trajectory), mesh, shared=1)(traced, cases)
 
 
-_batch_jit = jax.jit(_batch_on, static_argnums=(0, 1, 2))
+batch_program = jax.jit(batch_on, static_argnums=(0, 1, 2))
+"""The jitted batch program, ``batch_program(static, init_trajectory, mesh, traced, cases) -> (CaseMetrics, kept)``
+(static in its first three arguments): ``batch_program.lower(...).compile()`` gives its XLA executable."""
 
 
-def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
+def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None = None,
                   scenario: Scenario = MATCHED, t_final: float | None = None, solver=DEFAULT_SOLVER,
                   rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
                   max_steps: int = DEFAULT_MAX_STEPS, adjoint: str = "forward",
@@ -189,11 +210,11 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                   save_dt: float | None = None, fields=None, init_trajectory: bool = True,
                   divergence_threshold: float = 1.0, checkpoint: bool = False, check_dt: bool = True,
                   partials: str = "sparse", stages: str = "scan"):
-    """Validate a batch run and return (static config, init flag, shared traced inputs).
+    """Validate a batch run and return (static config, init_trajectory flag, shared traced inputs).
 
     The three are :class:`ehs_jax.internal.Static`, a bool and
     :class:`ehs_jax.internal.Traced`.  The expensive part of :func:`run_batch`
-    is ``ehs_jax.internal.batch_program(st, init, mesh, dyn, cases)``; tuning
+    is ``ehs_jax.internal.batch_program(static, init_trajectory, mesh, traced, cases)``; tuning
     and worst-case search call it (or its gradient) directly.  ``stages``
     as in :func:`run_batch` ("auto" decides on this batch's case-steps);
     ``adjoint`` as in :func:`~ehs_jax.simulate` (default "forward": plain
@@ -203,12 +224,13 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be an ehs_jax.Scenario, got {type(scenario).__name__}")
     n = case_count(cases)
-    setup = default_benchmark() if setup is None else setup
+    setup = default_setup() if setup is None else setup
     law, _ = resolve_controller(controller)
     if gains is None:
         gains = law.default_gains(setup)
     t_final = setup.t_final if t_final is None else t_final
     dt = fixed_step_dt(solver, dt, setup.dt)
+    u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     c0 = cases.case(0)
     opts = scenario.options()
     if opts["cylinder"] is not None:
@@ -220,7 +242,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
     if "noise_std" in opts:
         opts["noise_key"] = c0.noise_key
     keep = () if save_every is None and save_dt is None else _trajectory_fields(fields)
-    st, init, dyn = _prepare(c0.plant, setup.model, gains, setup.bounds if law.uses_bounds else None, setup.ref,
+    static, init_trajectory, traced = prepare(c0.plant, setup.model, gains, setup.bounds if law.uses_bounds else None, setup.ref,
                              t_final=t_final, theta_hat0=c0.theta_hat0, solver=solver, rtol=rtol, atol=atol, dt=dt,
                              max_steps=max_steps, adjoint=adjoint, disturbance=c0.disturbance, x0=c0.x0,
                              controller=controller, init_trajectory=init_trajectory, save_every=save_every,
@@ -229,20 +251,20 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmar
                              stages="scan" if stages == "auto" else stages, **opts)
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
-    numerics = st.solver
-    if isinstance(numerics, FixedStep):
-        numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * st.n_control * max(st.n_sub, 1)))
-    st = dataclasses.replace(st, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics)
-    return st, init, dyn
+    numerics = static.solver
+    if isinstance(numerics, FixedStep) and not isinstance(solver, FixedStep):  # an object's stages are its own
+        numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * static.n_control * max(static.n_sub, 1)))
+    static = dataclasses.replace(static, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics)
+    return static, init_trajectory, traced
 
 
 def _trajectory_fields(fields) -> tuple:
     if fields is None:
-        return _Record._fields
+        return Record._fields
     fields = tuple(fields)
-    bad = [f for f in fields if f not in _Record._fields]
+    bad = [f for f in fields if f not in Record._fields]
     if bad or not fields:
-        raise ValueError(f"fields must be a non-empty subset of {_Record._fields}, got {fields!r}")
+        raise ValueError(f"fields must be a non-empty subset of {Record._fields}, got {fields!r}")
     return fields
 
 
@@ -260,7 +282,7 @@ def _chunks(n: int, chunk_size: int, n_devices: int) -> list[np.ndarray]:
     return [np.minimum(np.arange(s, s + size), n - 1) for s in range(0, n, size)]
 
 
-def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | None = None,
+def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None = None,
               scenario: Scenario = MATCHED, t_final: float | None = None, solver=DEFAULT_SOLVER,
               rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
               max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None,
@@ -276,7 +298,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
       gains: the controller's gains (:class:`~ehs_jax.ARCGains` / :class:`~ehs_jax.PIDGains`);
         default the controller's ``default_gains(setup)``.
       setup: the shared model, bounds, reference and horizon
-        (:class:`~ehs_jax.Benchmark`; default :func:`~ehs_jax.default_benchmark`).
+        (:class:`~ehs_jax.Setup`; default :func:`~ehs_jax.default_setup`).
         Its plant, disturbance and theta_hat0 are replaced by each case's.
       scenario: :class:`Scenario` (default :data:`MATCHED`).
       t_final: override the setup's horizon [s].
@@ -284,7 +306,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         :func:`~ehs_jax.simulate` ("rk4" without dt takes the setup's dt).
       t_settle: metrics of e start here [s] (default t_final / 2).
       u_limit: the current [A] whose exceedance ``sat_frac`` counts (default
-        the scenario's u_max, else 0.03 A).
+        :func:`counted_current`: the scenario's u_max, else the setup's u_limit).
       chunk_size: cases per compiled call (rounded up to a multiple of the
         device count); memory grows with it, not with n.
       devices: devices to shard each chunk over (default ``jax.devices()``:
@@ -312,9 +334,7 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
         raise ValueError(f"group must be an ehs_jax.Pilot or None, got {group!r}")
     if group is not None:
         group.validate()
-    if u_limit is None:
-        u_limit = scenario.u_max if scenario.u_max is not None else 0.03
-    st, init, dyn = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
+    static, init_trajectory, traced = prepare_batch(cases, controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                                   t_settle=t_settle, u_limit=u_limit, save_every=save_every, save_dt=save_dt,
                                   fields=fields, init_trajectory=init_trajectory,
@@ -322,32 +342,32 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Benchmark | 
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())
-    placed = place(dyn, replicate)  # the programs' copy; dyn itself stays process-local
+    placed = place(traced, replicate)  # the programs' copy; traced itself stays process-local
     index = _chunks(n, chunk_size, len(devices))
     name = controller if isinstance(controller, str) else repr(controller)
 
     start = time.perf_counter()
     order = None
     grouped = None
-    if group is not None and st.solver.adaptive and st.n_sub == 0:
+    if group is not None and static.solver.adaptive and static.n_sub == 0:
         grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))
     if grouped is not None and len(grouped) > 1:
-        pilot, _ = _run_chunks(group.static(st), init, placed, cases, index, shard, None)
+        pilot, _ = _run_chunks(group.static(static), init_trajectory, placed, cases, index, shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
         index = [order[i] for i in grouped]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
-    metrics, record = _run_chunks(st, init, placed, cases, index, shard, bar)
+    metrics, record = _run_chunks(static, init_trajectory, placed, cases, index, shard, bar)
     bar.close()
     if order is not None:
         back = np.argsort(order)  # the inverse permutation: results in the cases' own order
         metrics = jax.tree_util.tree_map(lambda a: a[back], metrics)
         if record is not None:
             record = jax.tree_util.tree_map(lambda a: a[back], record)
-    trajectories = None if record is None else _solution(st, dyn, metrics, record)
+    trajectories = None if record is None else solution(static, traced, metrics, record)
     return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start, order)
 
 
-def _run_chunks(st, init, dyn, cases, index, shard, bar):
+def _run_chunks(static, init_trajectory, traced, cases, index, shard, bar):
     """(metrics, record or None) of the cases index[0], index[1], ... concatenated, padding dropped."""
     pending, done = None, []
     for i in range(len(index) + 1):
@@ -355,7 +375,7 @@ def _run_chunks(st, init, dyn, cases, index, shard, bar):
         # gather overlaps the devices' work
         launched = None
         if i < len(index):
-            launched = _batch_jit(st, init, shard.mesh, dyn, place(cases.take(index[i]), shard))
+            launched = batch_program(static, init_trajectory, shard.mesh, traced, place(cases.take(index[i]), shard))
         if pending is not None:
             done.append(fetch(pending))
             if bar is not None:

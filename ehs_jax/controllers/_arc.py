@@ -27,18 +27,18 @@ nominal backstepping turns both off.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
 
-from .params import ARCGains, Bounds, PlantParams
-from .plant import MIN_DROP_FRACTION, friction, load_flow, load_flow_gain
-from .projection import smooth_projection
+from ..params import ARCGains, Bounds, PlantParams
+from ..plant import MIN_DROP_FRACTION, friction, load_flow, load_flow_gain
+from ._projection import smooth_projection
 
 __all__ = ["ARCConfig", "ARC", "DRC", "AC", "NOMINAL", "ARC_PRACTICAL", "arc_control", "lyapunov_V4"]
-
-Array = Any
 
 # The controller divides by g3: keep its pressure drop at least this fraction of Ps.
 _MIN_DROP_FRACTION = MIN_DROP_FRACTION
@@ -80,7 +80,7 @@ class _Point(NamedTuple):
     r: tuple          # 5 scalars: x1d and its first four derivatives
 
 
-def _point(x: Array, xi: Array, theta_hat: Array, r: Array) -> _Point:
+def _point(x: ArrayLike, xi: ArrayLike, theta_hat: ArrayLike, r: ArrayLike) -> _Point:
     """Build a :class:`_Point` from arrays x (4,), xi (), theta_hat (3,), r (5,)."""
     dtype = jnp.result_type(float)
     x, theta_hat, r = (jnp.asarray(a, dtype) for a in (x, theta_hat, r))
@@ -93,10 +93,10 @@ _X2, _X3, _XI, _THETA, _R = 1, 2, 4, 5, 8
 
 
 class _Law(NamedTuple):
-    p: PlantParams    # the controller's nominal model
-    g: ARCGains
-    b: Bounds
-    cfg: ARCConfig
+    model: PlantParams  # the controller's nominal model
+    gains: ARCGains
+    bounds: Bounds
+    config: ARCConfig
     partials: str = "sparse"  # how _partials linearizes (static): "sparse" or "dense"
 
 
@@ -108,23 +108,24 @@ class _Partials(NamedTuple):
 
 def _theta_pi(th: tuple, law: _Law) -> tuple:
     """Projected estimates, one component at a time (keeps their tangents separate)."""
-    b = law.b
-    return tuple(smooth_projection(th[i], b.theta_min[i], b.theta_max[i], b.eps_theta[i]) for i in range(3))
+    bounds = law.bounds
+    return tuple(smooth_projection(th[i], bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])
+                 for i in range(3))
 
 
-def _model_friction(x2: Array, law: _Law) -> Array:
-    return friction(x2, law.p, "tanh")
+def _model_friction(x2: ArrayLike, law: _Law) -> Array:
+    return friction(x2, law.model, "tanh")
 
 
 def _flow_terms(P: _Point, law: _Law) -> tuple[Array, Array]:
     """(A x3 - b x2 - F_fc, -A x2 - Ctm x3): the regressors of x2' and x3' in (7)."""
     x2, x3 = P.x[1], P.x[2]
-    p = law.p
+    p = law.model
     return p.A * x3 - p.b * x2 - _model_friction(x2, law), -p.A * x2 - p.Ctm * x3
 
 
 def _load_flow(P: _Point, law: _Law) -> Array:
-    return load_flow(P.x[2], P.x[3], law.p, _MIN_DROP_FRACTION * law.p.Ps)
+    return load_flow(P.x[2], P.x[3], law.model, _MIN_DROP_FRACTION * law.model.Ps)
 
 
 def _calculable_flow_nonzero(P: _Point, law: _Law) -> dict:
@@ -205,13 +206,13 @@ def _theta_derivative(fn, P: _Point, law: _Law, v: tuple) -> Array:
     return _directional(fn, P, law, {_THETA + i: v[i] for i in range(3)})[1]
 
 
-def _robust_gain(theory_h: Array, k_s: Array, law: _Law) -> Array:
+def _robust_gain(theory_h: ArrayLike, k_s: ArrayLike, law: _Law) -> Array:
     """h_i of the configured robust form: theory (15)/(31)/(45), practical 4 k_is, or none."""
-    return law.cfg.theory_robust * theory_h + law.cfg.practical_robust * 4.0 * k_s
+    return law.config.theory_robust * theory_h + law.config.practical_robust * 4.0 * k_s
 
 
 def _gamma(law: _Law) -> Array:
-    return law.cfg.adaptation * jnp.asarray(law.g.gamma)
+    return law.config.adaptation * jnp.asarray(law.gains.gamma)
 
 
 class _Step1(NamedTuple):
@@ -223,7 +224,7 @@ class _Step1(NamedTuple):
 
 def _step1(P: _Point, law: _Law):
     """alpha2 = alpha2a + alpha2s, eq. (10)-(16).  Returns (alpha2, _Step1)."""
-    p, g, b = law.p, law.g, law.b
+    p, g, bounds = law.model, law.gains, law.bounds  # p.b is the model's viscous damping
     x1, x2 = P.x[0], P.x[1]
     thp = _theta_pi(P.theta_hat, law)
     e1, e1_dot = x1 - P.r[0], x2 - P.r[1]
@@ -231,11 +232,11 @@ def _step1(P: _Point, law: _Law):
     x2eq_dot = P.r[2] - g.kp * e1_dot - g.kI * e1
     F = _model_friction(x2, law)
     alpha2a = (p.b * x2 + F + (x2eq_dot - thp[1] - g.k2 * z2) / thp[0]) / p.A
-    thM = b.theta_M
+    thM = bounds.theta_M
     eps = g.eps2 / 3.0
-    h2 = (thM[0] ** 2 * (p.A * alpha2a - p.b * x2 - F) ** 2 + thM[1] ** 2 + b.delta_d ** 2) / eps
+    h2 = (thM[0] ** 2 * (p.A * alpha2a - p.b * x2 - F) ** 2 + thM[1] ** 2 + bounds.delta_d ** 2) / eps
     h2 = _robust_gain(h2, g.k2s, law)
-    alpha2s = -h2 * z2 / (4.0 * b.theta_min[0] * p.A)
+    alpha2s = -h2 * z2 / (4.0 * bounds.theta_min[0] * p.A)
     return alpha2a + alpha2s, _Step1(z2, alpha2a, alpha2s, h2)
 
 
@@ -251,7 +252,7 @@ class _Step2(NamedTuple):
 
 def _step2(P: _Point, law: _Law):
     """alpha3 = alpha3a + alpha3s for the load flow Q_L, eq. (22)-(35).  Returns (alpha3, _Step2)."""
-    p, g, b = law.p, law.g, law.b
+    p, g, bounds = law.model, law.gains, law.bounds  # p.b is the model's viscous damping
     alpha2, D2, s1 = _partials(_step1, P, law)
     thp = _theta_pi(P.theta_hat, law)
     gam = _gamma(law)
@@ -269,12 +270,12 @@ def _step2(P: _Point, law: _Law):
     # d alpha2/d theta_hat . Gamma tau3 (alpha2 does not depend on theta3)
     adapt2 = _theta_derivative(_step1, P, law, (gam[0] * tau3a, gam[1] * tau3b, jnp.zeros_like(tau3a)))
     alpha3a = (-g.k3 * z3 - alpha3e - adapt2) / thp[2]
-    thM = b.theta_M
+    thM = bounds.theta_M
     eps = g.eps3 / 4.0
     h3 = (thM[0] ** 2 * phi3a ** 2 + thM[1] ** 2 * D2.d_x2 ** 2 + thM[2] ** 2 * (f3 + alpha3a) ** 2
-          + D2.d_x2 ** 2 * b.delta_d ** 2) / eps
+          + D2.d_x2 ** 2 * bounds.delta_d ** 2) / eps
     h3 = _robust_gain(h3, g.k3s, law)
-    alpha3s = -h3 * z3 / (4.0 * b.theta_min[2])
+    alpha3s = -h3 * z3 / (4.0 * bounds.theta_min[2])
     alpha3 = alpha3a + alpha3s
     tau3c = -g.w3 * z3 * (f3 + alpha3)
     tau3 = jnp.stack([tau3a, tau3b, tau3c])
@@ -283,7 +284,7 @@ def _step2(P: _Point, law: _Law):
 
 def _step3(P: _Point, law: _Law):
     """Control u = u_a + u_s and adaptation law, eq. (36)-(47)."""
-    p, g, b = law.p, law.g, law.b
+    p, g, bounds = law.model, law.gains, law.bounds  # p.b is the model's viscous damping
     alpha3, D3, s2 = _partials(_step2, P, law)
     z2, z3 = s2.s1.z2, s2.z3
     thp = _theta_pi(P.theta_hat, law)
@@ -306,10 +307,10 @@ def _step3(P: _Point, law: _Law):
     adapt2 = _theta_derivative(_step1, P, law, (gam[0] * g.w3 * z3 * phi4a, -gam[1] * g.w3 * z3 * D3.d_x2,
                                                 jnp.zeros_like(z3)))
     u_a = p.tau / (p.K * g3) * (-g.k4 * z4 - alpha4e - adapt3 + adapt2)
-    thM = b.theta_M
+    thM = bounds.theta_M
     eps = g.eps4 / 4.0
     h4 = (thM[0] ** 2 * phi4a ** 2 + thM[1] ** 2 * D3.d_x2 ** 2 + thM[2] ** 2 * phi4c ** 2
-          + D3.d_x2 ** 2 * b.delta_d ** 2) / eps
+          + D3.d_x2 ** 2 * bounds.delta_d ** 2) / eps
     h4 = _robust_gain(h4, g.k4s, law)
     u_s = -p.tau * h4 * z4 / (4.0 * p.K * g3)
     theta_hat_dot = -gam * tau4
@@ -322,7 +323,7 @@ def _step3(P: _Point, law: _Law):
     return u_a + u_s, theta_hat_dot, diag
 
 
-def arc_control(x: Array, xi: Array, theta_hat: Array, r: Array, p_model: PlantParams,
+def arc_control(x: ArrayLike, xi: ArrayLike, theta_hat: ArrayLike, r: ArrayLike, p_model: PlantParams,
                 g: ARCGains, b: Bounds, config: ARCConfig = ARC, partials: str = "sparse"):
     """Evaluate the ARC law at one measured state.
 

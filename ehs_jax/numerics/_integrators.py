@@ -7,12 +7,12 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
+from jax import Array
+from jax.typing import ArrayLike
 
-from ._tree import anchored_zeros
+from .._tree import anchored_zeros
 
 __all__ = ["rk4_step", "rk4_stability", "STAGES"]
-
-Array = Any
 
 STAGES = ("scan", "unrolled")
 """How :func:`rk4_step` lays out its four stages in the compiled program (see there)."""
@@ -21,7 +21,7 @@ _C = (0.0, 0.5, 0.5, 1.0)          # stage times
 _B = (1.0 / 6, 2.0 / 6, 2.0 / 6, 1.0 / 6)  # weights
 
 
-def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, stages: str = "scan"):
+def rk4_step(f: Callable, t: ArrayLike, y: Any, dt: ArrayLike, has_aux: bool = False, stages: str = "scan"):
     """One RK4 step of y' = f(t, y) over a pytree state y.
 
     The four stages are a ``lax.scan`` over one flat state vector, so ``f``
@@ -61,6 +61,6 @@ def rk4_step(f: Callable, t: Array, y: Any, dt: Array, has_aux: bool = False, st
     return y_next, jax.tree_util.tree_map(lambda a: a[0], aux)
 
 
-def rk4_stability(z: Array) -> Array:
+def rk4_stability(z: ArrayLike) -> Array:
     """RK4's stability function R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24 (z = lambda dt)."""
     return 1.0 + z * (1.0 + z * (0.5 + z * (1.0 / 6.0 + z / 24.0)))

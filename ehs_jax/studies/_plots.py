@@ -13,8 +13,8 @@ import matplotlib
 
 import numpy as np
 
-from .batch import BatchResult
-from .cases import Cases
+from ._batch import BatchResult
+from ._cases import Cases
 
 __all__ = ["plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound"]
 
@@ -32,17 +32,17 @@ def _axes(ax, nrows=1, ncols=1, **kw):
 
 
 def _stable(result: BatchResult) -> np.ndarray:
-    return ~result.unstable
+    return ~result.diverged
 
 
 def plot_metric_cdf(results: Mapping[str, BatchResult], metric: str = "rms_e", ax=None, scale: float = 1e6,
                     unit: str = "um", title: str | None = None):
-    """Empirical CDF of a per-case metric for each controller (stable cases; unstable counted in the legend)."""
+    """Empirical CDF of a per-case metric for each controller (cases that did not diverge; the diverged counted in the legend)."""
     fig, ax = _axes(ax, figsize=(6, 4))
     for name, res in results.items():
         values = np.sort(np.asarray(getattr(res.metrics, metric))[_stable(res)]) * scale
-        n_bad = int(np.sum(res.unstable))
-        label = name + (f" ({n_bad} unstable)" if n_bad else "")
+        n_bad = int(np.sum(res.diverged))
+        label = name + (f" ({n_bad} diverged)" if n_bad else "")
         if values.size:
             ax.step(values, np.arange(1, values.size + 1) / res.n, where="post", label=label)
         else:

@@ -14,23 +14,23 @@ most max(F_brk, Fc)/m, :attr:`~ehs_jax.PlantParams.friction_bound`).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
 
-from . import _validation as v
-from .cylinder import CylinderParams
-from .disturbances import MultisineDisturbance
-from .params import Bounds, PlantParams, theta_from_plant
+from .. import _validation as v
+from ..cylinder import CylinderParams
+from ..disturbances import MultisineDisturbance
+from ..params import Bounds, PlantParams, plant_with_theta, theta_from_plant, with_fields
 
 __all__ = ["Cases", "Spreads", "CylinderSpreads", "sample_cases", "DISTURBANCE_KINDS", "case_count",
            "broadcast_cylinder"]
-
-Array = Any
 
 DISTURBANCE_KINDS = ("constant", "sinusoid", "multisine", "mixed")
 
@@ -99,7 +99,7 @@ class Cases(NamedTuple):
     @property
     def theta(self) -> Array:
         """(n, 3) true parameters (1/m, d_n, 4 beta_e/Vt)."""
-        return jnp.stack([1.0 / self.plant.m, jnp.asarray(self.disturbance.offset), self.plant.theta3], axis=-1)
+        return theta_from_plant(self.plant, self.disturbance.offset)
 
     def case(self, i: int) -> "Cases":
         """Case i, without the leading axis."""
@@ -190,7 +190,7 @@ def _check_options(n, disturbance, n_tones, band, spreads, x0_spread, theta_hat0
         raise ValueError(f"theta_hat0 must be 'nominal', 'random' or a (3,) array, got {theta_hat0!r}")
 
 
-def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds: Bounds | None = None,
+def sample_cases(key: ArrayLike, n: int, *, model: PlantParams | None = None, bounds: Bounds | None = None,
                  disturbance: str = "mixed", n_tones: int = 8, band=(2.0, 20.0),
                  amplitude: float | None = None, spreads: Spreads = Spreads(),
                  x0_spread=(2e-3, 0.02, 2e5, 0.0), theta_hat0="random", drift: float = 0.0,
@@ -243,14 +243,12 @@ def sample_cases(key: Array, n: int, *, model: PlantParams | None = None, bounds
     fields = {name: _spread(keys[3 + i], n, getattr(model, name), getattr(sp, name))
               for i, name in enumerate(Spreads._fields)}
     fc_ratio = fields["Fc"] / model.Fc if float(model.Fc) > 0 else 1.0
-    fields.update(m=1.0 / theta[:, 0], beta_e=theta[:, 2] * model.Vt / 4.0,
-                  F_brk=model.F_brk * fc_ratio)  # the breakaway force spreads with Fc
+    fields.update(F_brk=model.F_brk * fc_ratio)  # the breakaway force spreads with Fc
     others = {f: jnp.full((n,), getattr(model, f), jnp.result_type(float))
               for f in PlantParams.__dataclass_fields__ if f not in fields}
-    plant = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model),
-                                         [({**fields, **others})[f] for f in PlantParams.__dataclass_fields__])
+    plant = plant_with_theta(with_fields(model, **fields, **others), theta)
 
-    friction_gap = jnp.maximum(fields["F_brk"], fields["Fc"]) / fields["m"]
+    friction_gap = jnp.maximum(plant.F_brk, plant.Fc) / plant.m
     if amplitude is None:
         budget = float(bounds.delta_d) - float(jnp.max(friction_gap))
         if budget <= 0:

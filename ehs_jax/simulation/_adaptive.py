@@ -13,7 +13,7 @@ Metrics are exact, not sampled:
   controller, so no step straddles it and the late-time indicator is
   constant on every step.
 * Maxima are taken over the accepted steps' end points, by a wrapper solver
-  (:class:`_Monitored`) whose state carries them: diffrax keeps a solver's
+  (:class:`~ehs_jax.simulation._monitored.Monitored`) whose state carries them: diffrax keeps a solver's
   state only from accepted steps.  The current and V4 at a step's end come
   from the quadrature channels of the vector field there, which an FSAL
   solver has already evaluated.
@@ -27,21 +27,22 @@ Metrics are exact, not sampled:
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import diffrax as dfx
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
+from jax import Array
 
-from .loop import _make_loop, flatten_state, unflatten_state
-from .plant import PRESSURE_LIMIT_FRACTION
-from .solution import CaseMetrics, Status
+from ..plant import PRESSURE_LIMIT_FRACTION
+from ._loop import flatten_state, make_loop, unflatten_state
+from ._metrics import at_force_limit, case_metrics, current_channels, safe_sqrt
+from ._monitored import Monitored, best_of
+from ._scan import segment_length, segmented_scan
+from ._solution import CaseMetrics, Status
 
 __all__ = ["STATE_SCALES", "run_adaptive"]
 
-Array = Any
 
 STATE_SCALES = {
     "x_L": 1e-2, "v": 1e-1, "P_L": 1e6, "Q_L": 2e-5, "x_v": 1e-5, "x_v'": 1e-2, "x_v''": 1e1,
@@ -71,141 +72,13 @@ class _Maxima(NamedTuple):
     max_pressure: Array  # |P_L| / P_stall
 
 
-class _Peaks(NamedTuple):
-    """Running maxima of nonnegative monitored values, and the last two accepted points."""
-
-    best: Any   # pytree of maxima so far
-    t: Array    # (2,) times of the last two accepted points
-    y: Array    # (2, n) states there
-    f: Array    # (2, n) vector field there
-    v: Array    # (2,) the refined component's values there
-
-
-def _vertex_time(t0, t1, t2, v0, v1, v2):
-    """(is v1 a local maximum, time of the top of the parabola through the three points, in [t0, t2])."""
-    h1, h2 = t1 - t0, t2 - t1
-    spaced = (h1 > 0) & (h2 > 0)
-    h1s, h2s = jnp.where(spaced, h1, 1.0), jnp.where(spaced, h2, 1.0)
-    d1, d2 = (v1 - v0) / h1s, (v2 - v1) / h2s
-    c = (d2 - d1) / (h1s + h2s)
-    peak = spaced & (v1 >= v0) & (v1 >= v2) & (c < 0)
-    cs = jnp.where(peak, c, -1.0)
-    return peak, jnp.clip(t1 - (d1 + cs * h1s) / (2.0 * cs), t0, t2)
-
-
-def _hermite(t, ta, tb, ya, yb, fa, fb):
-    """The cubic Hermite interpolant of (y, y') at ta, tb, evaluated at t (error O(h^4))."""
-    h = jnp.where(tb > ta, tb - ta, 1.0)
-    s = jnp.clip((t - ta) / h, 0.0, 1.0)
-    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-    return h00 * ya + h10 * h * fa + h01 * yb + h11 * h * fb
-
-
-class _Monitored(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
-    """Wraps a diffrax solver; its state also carries the maxima of ``monitor``
-    over the accepted steps (diffrax keeps a solver's state only from accepted steps).
-
-    monitor(t, y, f) -> (values, active): pytrees of nonnegative scalars and
-    of bools (whether a value counts at t); f is the vector field at (t, y),
-    the FSAL evaluation where the solver has one, else evaluated here.
-
-    Step ends sample a peak with an error O(h^2).  So where the leaf
-    ``refine`` of the values has a local maximum at a step end, the monitor
-    is also evaluated at the top of the parabola through the last three step
-    ends, on the cubic Hermite interpolant of the solution there: one more
-    vector-field evaluation per step, and a genuine sample of the function
-    (the maxima never exceed its values, up to the interpolant's O(h^4)).
-    """
-
-    solver: dfx.AbstractSolver
-    monitor: Callable = eqx.field(static=True)
-    refine: int | None = eqx.field(static=True, default=None)
-
-    @property
-    def term_structure(self):
-        return self.solver.term_structure
-
-    @property
-    def interpolation_cls(self):  # pyright: ignore
-        return self.solver.interpolation_cls
-
-    @property
-    def term_compatible_contr_kwargs(self):
-        return self.solver.term_compatible_contr_kwargs
-
-    @property
-    def scan_kind(self):
-        # read by diffrax's adjoints (which see the wrapped Runge-Kutta solver through isinstance)
-        return getattr(self.solver, "scan_kind", "lax")
-
-    def order(self, terms):
-        return self.solver.order(terms)
-
-    def error_order(self, terms):
-        return self.solver.error_order(terms)
-
-    def _vf_at(self, terms, t, y, args, state):
-        # the FSAL solvers' state is (first_step, f(t, y)) at the step's end
-        if isinstance(state, tuple) and len(state) == 2:
-            return state[1]
-        return self.solver.func(terms, t, y, args)
-
-    def _count(self, best, t, y, f):
-        values, active = self.monitor(t, y, f)
-        new = jax.tree_util.tree_map(lambda b, v, a: jnp.where(a, jnp.maximum(b, v), b), best, values, active)
-        return new, jax.tree_util.tree_leaves(values)
-
-    def init(self, terms, t0, t1, y0, args):
-        inner = self.solver.init(terms, t0, t1, y0, args)
-        f0 = self._vf_at(terms, t0, y0, args, inner)
-        values, active = self.monitor(t0, y0, f0)
-        best = jax.tree_util.tree_map(lambda v, a: jnp.where(a, v, jnp.zeros_like(v)), values, active)
-        if self.refine is None:
-            return inner, best
-        v0 = jax.tree_util.tree_leaves(values)[self.refine]
-        pair = lambda a: jnp.stack([a, a])  # noqa: E731
-        return inner, _Peaks(best, pair(t0), pair(y0), pair(f0), pair(v0))
-
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        inner, peaks = solver_state
-        y1, y_error, dense_info, inner, result = self.solver.step(terms, t0, t1, y0, args, inner, made_jump)
-        f1 = self._vf_at(terms, t1, y1, args, inner)
-        if self.refine is None:
-            return y1, y_error, dense_info, (inner, self._count(peaks, t1, y1, f1)[0]), result
-        best, leaves = self._count(peaks.best, t1, y1, f1)
-        v1 = leaves[self.refine]
-        (ta, tb), (ya, yb), (fa, fb) = peaks.t, peaks.y, peaks.f
-        is_peak, t_top = _vertex_time(ta, tb, t1, peaks.v[0], peaks.v[1], v1)
-        t_top = jnp.where(is_peak, t_top, t1)
-        before = t_top < tb
-        y_top = jnp.where(before, _hermite(t_top, ta, tb, ya, yb, fa, fb), _hermite(t_top, tb, t1, yb, y1, fb, f1))
-        top, _ = self._count(best, t_top, y_top, self.solver.func(terms, t_top, y_top, args))
-        best = jax.tree_util.tree_map(lambda a, b: jnp.where(is_peak, a, b), top, best)
-        shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
-        peaks = _Peaks(best, shift(peaks.t, t1), shift(peaks.y, y1), shift(peaks.f, f1), shift(peaks.v, v1))
-        return y1, y_error, dense_info, (inner, peaks), result
-
-    def func(self, terms, t0, y0, args):
-        return self.solver.func(terms, t0, y0, args)
-
-
-def _best(state):
-    """The maxima of a :class:`_Monitored` solver's final state."""
-    return state.best if isinstance(state, _Peaks) else state
-
-
-def _safe_sqrt(x: Array) -> Array:
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
-
-
 def _scales(loop, s0) -> Array:
     """(n,) typical magnitudes of the raveled loop state (see :data:`STATE_SCALES`)."""
     sc, dtype = STATE_SCALES, s0.xi.dtype
-    pressures = [sc["P_L"]] * (2 if loop.st.plant == "two-chamber" else 1)  # P_L, or P1 and P2
-    x = [sc["x_L"], sc["v"], *pressures] + ([sc["x_v"], sc["x_v'"], sc["x_v''"]] if loop.st.valve == "full"
+    pressures = [sc["P_L"]] * (2 if loop.static.plant == "two-chamber" else 1)  # P_L, or P1 and P2
+    x = [sc["x_L"], sc["v"], *pressures] + ([sc["x_v"], sc["x_v'"], sc["x_v''"]] if loop.static.valve == "full"
                                             else [sc["Q_L"]])
-    b = loop.dyn.bounds
+    b = loop.traced.bounds
     width = (jnp.asarray(b.theta_max) - jnp.asarray(b.theta_min)) if b is not None else jnp.ones(3, dtype)
     return jnp.concatenate([jnp.asarray(x, dtype), jnp.asarray([sc["xi"]], dtype), jnp.asarray(width, dtype),
                             jnp.asarray(sc["ed"], dtype)])
@@ -224,7 +97,7 @@ def _norm(n: int):
         state = err[:n]
         finite = jnp.all(jnp.isfinite(state))
         mean_sq = jnp.mean(jnp.where(finite, state, 0.0) ** 2)
-        return jnp.where(finite, _safe_sqrt(mean_sq), jnp.inf)
+        return jnp.where(finite, safe_sqrt(mean_sq), jnp.inf)
 
     return norm
 
@@ -232,7 +105,7 @@ def _norm(n: int):
 def _controller(num, loop, atol: Array, n: int):
     pid = dfx.PIDController(rtol=num.rtol, atol=atol, pcoeff=num.pcoeff, icoeff=num.icoeff, norm=_norm(n))
     # t_settle a jump time: no step straddles it, so the late-time indicator is constant on each step
-    return dfx.ClipStepSizeController(pid, jump_ts=jnp.reshape(loop.dyn.t_settle, (1,)))
+    return dfx.ClipStepSizeController(pid, jump_ts=jnp.reshape(loop.traced.t_settle, (1,)))
 
 
 def _status(sol, maxima: _Maxima) -> Array:
@@ -247,26 +120,12 @@ def _status(sol, maxima: _Maxima) -> Array:
 
 
 def _metrics(loop, q, maxima: _Maxima, final_e, t_end, status, n_steps, n_rejected) -> CaseMetrics:
-    dyn, tiny = loop.dyn, jnp.finfo(t_end.dtype).tiny
-    late = jnp.maximum(t_end - dyn.t_settle, tiny)
-    span = jnp.maximum(t_end, tiny)
-    ratio = maxima.max_ratio if loop.st.law.has_lyapunov else jnp.full_like(maxima.max_ratio, jnp.nan)
-    return CaseMetrics(rms_e=_safe_sqrt(q[_E2] / late), max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u,
-                       rms_u=_safe_sqrt(q[_U2] / span), sat_frac=q[_SAT] / span,
-                       u_excess=_safe_sqrt(q[_EXCESS2] / span), max_V4_ratio=ratio,
-                       max_pressure=maxima.max_pressure, force_limit_frac=q[_FORCE] / span, V4_0=loop.V4_0,
-                       n_steps=jnp.asarray(n_steps, jnp.int32), n_rejected=jnp.asarray(n_rejected, jnp.int32), t_end=t_end, status=status)
-
-
-def _u_channels(loop, u: Array) -> list:
-    abs_u = jnp.abs(u)
-    over = jnp.maximum(abs_u - loop.dyn.u_limit, 0.0)
-    return [u ** 2, over ** 2, (abs_u >= loop.dyn.u_limit).astype(u.dtype), abs_u]
-
-
-def _at_force_limit(loop, x: Array) -> Array:
-    """1.0 where the plant state x is at the force limit (Status.FORCE_LIMITED), else 0.0."""
-    return (loop.force_ratio(x) >= PRESSURE_LIMIT_FRACTION).astype(x.dtype)
+    tiny = jnp.finfo(t_end.dtype).tiny
+    return case_metrics(law=loop.static.law, e2=q[_E2], late=jnp.maximum(t_end - loop.traced.t_settle, tiny),
+                        u2=q[_U2], excess2=q[_EXCESS2], sat=q[_SAT], force=q[_FORCE], span=jnp.maximum(t_end, tiny),
+                        max_e=maxima.max_e, final_e=final_e, max_u=maxima.max_u, max_ratio=maxima.max_ratio,
+                        max_pressure=maxima.max_pressure, V4_0=loop.V4_0, n_steps=n_steps, n_rejected=n_rejected,
+                        t_end=t_end, status=status)
 
 
 def _hold_after_end(ts, ys, t_end, y_end):
@@ -276,38 +135,38 @@ def _hold_after_end(ts, ys, t_end, y_end):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _closed_loop(st, t, y, dyn):
+def _closed_loop(static, t, y, traced):
     """(dy/dt with the quadrature channels, record) of the continuous-time loop at (t, y).
 
-    A jitted function of (t, y, dyn), static in the loop's structure: diffrax
+    A jitted function of (t, y, traced), static in the loop's structure: diffrax
     traces a solver step several times (shape inference, the stage loop, the
     peak refinement), and every trace then reuses one trace of the law.
     """
-    loop = _make_loop(st, dyn)
-    nx = dyn.x0.shape[0]
+    loop = make_loop(static, traced)
+    nx = traced.x0.shape[0]
     ds, rec = loop.rhs(t, unflatten_state(y, nx))
-    late = (t >= dyn.t_settle).astype(y.dtype)
+    late = (t >= traced.t_settle).astype(y.dtype)
     V4 = loop.V4(rec.V4)
-    u2, excess2, sat, abs_u = _u_channels(loop, rec.u)
-    q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, _at_force_limit(loop, rec.x)])
+    u2, excess2, sat, abs_u = current_channels(rec.u, loop.traced.u_limit)
+    q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, at_force_limit(loop, rec.x)])
     return jnp.concatenate([flatten_state(ds), q]), rec
 
 
 def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     """(CaseMetrics, {field: (n_save, ...)} or None) of one continuous-control run."""
-    st, dyn = loop.st, loop.dyn
+    static, traced = loop.static, loop.traced
     flat0 = flatten_state(s0)
     n, dtype, nx = flat0.shape[0], flat0.dtype, s0.x.shape[0]
 
     def vf(t, y, args):
-        return _closed_loop(st, t, y, args)[0]
+        return _closed_loop(static, t, y, args)[0]
 
     def monitor(t, y, f):
         x = loop.to_physical(y[:nx])
         e = x[0] - loop.ref(t)[0]
         values = _Maxima(jnp.abs(e), f[n + _ABS_U], loop.bound_ratio(t, f[n + _V4]), loop.force_ratio(x))
         on = jnp.asarray(True)
-        return values, _Maxima(t >= dyn.t_settle, on, on, on)
+        return values, _Maxima(t >= traced.t_settle, on, on, on)
 
     scales = _scales(loop, s0)
 
@@ -315,16 +174,16 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
         # or the plant's state escapes: an unstable fast mode (the valve) can run away
         # long before x_L leaves the reference, and would otherwise exhaust the step budget
         escaped = jnp.any(jnp.abs(y[:nx]) > _ESCAPE * scales[:nx])
-        return (jnp.abs(y[0] - loop.ref(t)[0]) > dyn.e_max) | escaped | loop.chamber_empty(y[:nx])
+        return (jnp.abs(y[0] - loop.ref(t)[0]) > traced.e_max) | escaped | loop.chamber_empty(y[:nx])
 
     atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
     y0 = jnp.concatenate([flat0, jnp.zeros(_NQ, dtype)])
     ts = jnp.asarray(save_ts, dtype) if keep else None
     # the current's peaks are refined (the valve's limit is checked against them)
-    solver = _Monitored(num.solver(), monitor, refine=1)
+    solver = Monitored(num.solver(), monitor, refine=1)
     # static limits: diffrax checks them at trace time, so a run that saves no points has no
     # host callback and JAX's persistent cache (use_compilation_cache) can store it
-    sol = dfx.diffeqsolve(dfx.ODETerm(vf), solver, 0.0, float(st.t_final), num.dt0, y0, args=dyn,
+    sol = dfx.diffeqsolve(dfx.ODETerm(vf), solver, 0.0, float(static.t_final), num.dt0, y0, args=traced,
                           saveat=dfx.SaveAt(ts=ts, t1=True, solver_state=True),
                           stepsize_controller=_controller(num, loop, atol, n), adjoint=num.adjoint_object(),
                           event=dfx.Event(diverging), max_steps=num.max_steps, throw=False)
@@ -332,7 +191,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     # failed run's saved t1 at inf)
     peaks = sol.solver_state[1]
     y_end, t_end = peaks.y[1], peaks.t[1]
-    maxima = _best(peaks)
+    maxima = best_of(peaks)
     x_end = loop.to_physical(y_end[:nx])
     final_e = jnp.abs(x_end[0] - loop.ref(t_end)[0])
     status = _status(sol, maxima) | jnp.where(loop.chamber_empty(y_end[:nx]), int(Status.CHAMBER_EMPTY), 0)
@@ -341,7 +200,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     if not keep:
         return metrics, None
     ys = _hold_after_end(ts, sol.ys[:-1], t_end, y_end)
-    rec = jax.vmap(lambda t, y: _closed_loop(st, t, y, dyn)[1])(ts, ys)
+    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(ts, ys)
     return metrics, {f: getattr(rec, f) for f in keep}
 
 
@@ -355,12 +214,6 @@ class _Carry(NamedTuple):
     t_end: Array
 
 
-def _segment_length(n: int) -> int:
-    """The largest divisor of n not above sqrt(n): segments for sqrt(n)-memory checkpointing."""
-    root = int(np.ceil(np.sqrt(n)))
-    return max(d for d in range(1, root + 1) if n % d == 0)
-
-
 def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     """(CaseMetrics, {field: (n_save + 1, ...)} or None) of one sampled-data run (ZOH at loop.control_dt).
 
@@ -369,8 +222,8 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     records the point at t_final (one trace of the law serves both).
     """
     dtype = s0.xi.dtype
-    dyn, st = loop.dyn, loop.st
-    n_control, Ts = st.n_control, loop.control_dt
+    traced, static = loop.traced, loop.static
+    n_control, Ts = static.n_control, loop.control_dt
     nx = s0.x.shape[0]
     budget = max(num.max_steps // n_control, 1)
     atol = num.atol * jnp.concatenate([_scales(loop, s0)[:nx], jnp.ones(2, dtype)])
@@ -387,18 +240,18 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             x = y[:nx]
             physical = loop.to_physical(x)
             e = physical[0] - loop.ref(t)[0]
-            late = (t >= dyn.t_settle).astype(dtype)
+            late = (t >= traced.t_settle).astype(dtype)
             return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late * e ** 2,
-                                                                         _at_force_limit(loop, physical)])])
+                                                                         at_force_limit(loop, physical)])])
 
         def monitor(s, y, f):
             t = t0 + s
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
             values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
-            return values, _Maxima(t >= dyn.t_settle, on, on, on)
+            return values, _Maxima(t >= traced.t_settle, on, on, on)
 
-        return dfx.diffeqsolve(dfx.ODETerm(vf), _Monitored(solver, monitor), 0.0, Ts, dt0,
+        return dfx.diffeqsolve(dfx.ODETerm(vf), Monitored(solver, monitor), 0.0, Ts, dt0,
                                jnp.concatenate([x0, jnp.zeros(2, dtype)]),
                                saveat=dfx.SaveAt(t1=True, solver_state=True),
                                stepsize_controller=_controller(num, loop, atol, nx), adjoint=adjoint,
@@ -416,13 +269,13 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         s_new = s._replace(x=y_end[:nx], xi=s.xi + Ts * (meas[0] - r[0]), theta_hat=s.theta_hat + Ts * thd,
                            ed=loop.transition @ s.ed)
         V4 = loop.V4(rec.V4)
-        u2, excess2, sat, abs_u = _u_channels(loop, u)
+        u2, excess2, sat, abs_u = current_channels(u, loop.traced.u_limit)
         interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts, y_end[nx + 1]])
-        at_instant = _Maxima(jnp.where(t >= dyn.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
+        at_instant = _Maxima(jnp.where(t >= traced.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
                              loop.force_ratio(rec.x))
         live = (k < n_control) & ((c.status & failed_bits) == 0)
         emptied = loop.chamber_empty(y_end[:nx])
-        diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > dyn.e_max) | emptied
+        diverged = ~jnp.all(jnp.isfinite(y_end)) | (jnp.abs(rec.e) > traced.e_max) | emptied
         ok = sol.result == dfx.RESULTS.successful
         flags = (jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(emptied, int(Status.CHAMBER_EMPTY), 0)
                  | jnp.where(~diverged & (sol.result == dfx.RESULTS.max_steps_reached), int(Status.MAX_STEPS), 0)
@@ -434,7 +287,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         counted = (k <= n_control) & ((c.status & failed_bits) == 0)
         maxima = jax.tree_util.tree_map(lambda a, b: jnp.where(counted, jnp.maximum(a, b), a), c.maxima, at_instant)
         maxima = jax.tree_util.tree_map(lambda a, b: jnp.where(advance, jnp.maximum(a, b), a), maxima,
-                                        _best(sol.solver_state[1]))
+                                        best_of(sol.solver_state[1]))
         carry = _Carry(jax.tree_util.tree_map(lambda a, b: jnp.where(advance, a, b), s_new, s), maxima,
                        jnp.where(advance, c.q + interval, c.q),
                        c.status | jnp.where(live, flags, 0).astype(jnp.int32),
@@ -443,33 +296,17 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
                        jnp.where(advance, t + Ts, c.t_end))
         return carry, rec
 
-    if st.checkpoint:
-        instant = jax.checkpoint(instant)
-    S = save_every if keep else _segment_length(n_control)
     zero = jnp.zeros((), dtype)
 
-    def segment(carry, kc):
-        def inner(cc, j):
-            c, kept = cc
-            c, rec = instant(c, kc * S + j)
-            if keep:
-                kept = {f: jnp.where(j == 0, getattr(rec, f), old) for f, old in kept.items()}
-            return (c, kept), None
-
-        (carry, kept), _ = jax.lax.scan(inner, (carry, kept0_of(carry)), jnp.arange(S))
-        return carry, kept
-
     def kept0_of(carry):
-        if not keep:
-            return None
         zero_rec = loop.record(zero, carry.s, loop.r(zero, carry.s.ed), zero, (zero, jnp.zeros(3, dtype), zero, zero))
         return {f: jnp.zeros_like(getattr(zero_rec, f)) for f in keep}
 
-    if st.checkpoint:
-        segment = jax.checkpoint(segment)
     c0 = _Carry(s0, _Maxima(zero, zero, zero, zero), jnp.zeros(_NQ, dtype), jnp.zeros((), jnp.int32),
                 jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), zero)
-    c, kept = jax.lax.scan(segment, c0, jnp.arange(n_control // S + 1))
+    every = save_every if keep else segment_length(n_control)
+    c, kept = segmented_scan(instant, c0, n_updates=n_control, every=every, kept0=kept0_of,
+                             checkpoint=static.checkpoint)
     x_end = loop.to_physical(c.s.x)
     final_e = jnp.abs(x_end[0] - loop.ref(c.t_end)[0])
     status = c.status | jnp.where(c.maxima.max_pressure >= PRESSURE_LIMIT_FRACTION, int(Status.PRESSURE_LIMIT),
@@ -479,7 +316,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
 
 
 def run_adaptive(loop, s0, num, *, save_ts: tuple, save_every: int, keep: tuple):
-    """The run's (CaseMetrics, kept trajectories or None) on an :class:`~ehs_jax.solvers.Adaptive` solver."""
+    """The run's (CaseMetrics, kept trajectories or None) on an :class:`~ehs_jax.Adaptive` solver."""
     if loop.sampled:
         return run_sampled(loop, s0, num, save_every, keep)
     return run_continuous(loop, s0, num, save_ts, keep)

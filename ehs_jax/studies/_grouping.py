@@ -48,11 +48,11 @@ class Pilot(NamedTuple):
             raise ValueError(f"Pilot.chunk_size must be a positive int, got {self.chunk_size!r}")
         return self
 
-    def static(self, st):
-        """The pilot's static configuration: st over the pilot's horizon and budget, metrics only."""
-        horizon = self.fraction * st.t_final
-        solver = dataclasses.replace(st.solver, max_steps=self.max_steps)
-        return dataclasses.replace(st, t_final=horizon, dt=horizon, solver=solver, keep=(), save_ts=(),
+    def static(self, static):
+        """The pilot's static configuration: static over the pilot's horizon and budget, metrics only."""
+        horizon = self.fraction * static.t_final
+        solver = dataclasses.replace(static.solver, max_steps=self.max_steps)
+        return dataclasses.replace(static, t_final=horizon, dt=horizon, solver=solver, keep=(), save_ts=(),
                                    checkpoint=False)
 
     @staticmethod

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Any
 
-from .params import PIDGains
+from jax import Array
+from jax.typing import ArrayLike
+from ..params import PIDGains
 
 __all__ = ["pid_control"]
 
-Array = Any
 
-
-def pid_control(x: Array, xi: Array, r: Array, g: PIDGains) -> Array:
+def pid_control(x: ArrayLike, xi: ArrayLike, r: ArrayLike, g: PIDGains) -> Array:
     """u [A] = -(kp e + ki xi + kd e') + kff x_Ld'.
 
     Args:

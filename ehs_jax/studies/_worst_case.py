@@ -23,23 +23,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax import Array
+from jax.typing import ArrayLike
 
-from ._progress import progress_bar
-from .batch import MATCHED, Scenario, _run_case, prepare_batch
-from .benchmark import Benchmark, default_benchmark
-from .cases import Cases, broadcast_cylinder
-from .cylinder import CylinderParams
-from .devices import case_sharding, fetch, per_device, place, replicate
-from .disturbances import MultisineDisturbance
-from .params import theta_from_plant
-from .arc import ARCConfig
-from .controller import Controller, resolve_controller
-from .solution import diverged, failed
-from .solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
+from .._progress import progress_bar
+from ._batch import MATCHED, Scenario, run_case, prepare_batch
+from ._setup import Setup, default_setup
+from ._cases import Cases, broadcast_cylinder
+from ..cylinder import CylinderParams
+from ..devices import case_sharding, fetch, per_device, place, replicate
+from ..disturbances import MultisineDisturbance
+from ..params import plant_with_theta, theta_from_plant, with_fields
+from ..controllers._arc import ARCConfig
+from ..controllers._laws import Controller, resolve_controller
+from ..simulation import diverged, failed
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 
 __all__ = ["SearchBox", "WorstCase", "worst_case_search", "cases_from_unit"]
-
-Array = Any
 
 N_SEARCH = 6
 
@@ -53,7 +53,7 @@ class SearchBox(NamedTuple):
     band: tuple = (2.0, 20.0)
 
 
-def _default_box(setup: Benchmark) -> SearchBox:
+def _default_box(setup: Setup) -> SearchBox:
     b, p = setup.bounds, setup.model
     # keep |d~| + friction mismatch <= delta_d over the whole box (m >= 1/theta1max)
     a_max = float(b.delta_d) - float(p.friction_bound) * float(b.theta_max[0])
@@ -62,7 +62,7 @@ def _default_box(setup: Benchmark) -> SearchBox:
     return SearchBox(jnp.asarray(b.theta_min), jnp.asarray(b.theta_max), a_max)
 
 
-def cases_from_unit(q: Array, box: SearchBox, setup: Benchmark) -> Cases:
+def cases_from_unit(q: ArrayLike, box: SearchBox, setup: Setup) -> Cases:
     """Cases (leading axis n) from unit-box points q (n, 6); x0 = 0, theta_hat0 = the model's."""
     q = jnp.asarray(q)
     n = q.shape[0]
@@ -70,10 +70,8 @@ def cases_from_unit(q: Array, box: SearchBox, setup: Benchmark) -> Cases:
     theta = lo + (hi - lo) * q[:, :3]
     model = setup.model
     dtype = q.dtype
-    leaves = {f: jnp.full((n,), getattr(model, f), dtype) for f in model.__dataclass_fields__}
-    leaves.update(m=1.0 / theta[:, 0], beta_e=theta[:, 2] * model.Vt / 4.0)
-    plant = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model),
-                                         [leaves[f] for f in model.__dataclass_fields__])
+    plant = plant_with_theta(with_fields(model, **{f: jnp.full((n,), getattr(model, f), dtype)
+                                                   for f in model.__dataclass_fields__}), theta)
     w_lo, w_hi = box.band
     dist = MultisineDisturbance(theta[:, 1], box.amplitude * q[:, 3:4], (w_lo + (w_hi - w_lo) * q[:, 4:5]),
                                 2 * jnp.pi * q[:, 5:6])
@@ -82,7 +80,7 @@ def cases_from_unit(q: Array, box: SearchBox, setup: Benchmark) -> Cases:
                  broadcast_cylinder(CylinderParams(), n))
 
 
-def _project(q: Array) -> Array:
+def _project(q: ArrayLike) -> Array:
     return jnp.concatenate([jnp.clip(q[..., :5], 0.0, 1.0), jnp.mod(q[..., 5:], 1.0)], axis=-1)
 
 
@@ -127,46 +125,46 @@ class WorstCase(NamedTuple):
                 "search_s": self.search_s, "random_s": self.random_s}
 
 
-def _rms(st, init, dyn, box, setup, q_one):
+def _rms(static, init_trajectory, traced, box, setup, q_one):
     case = jax.tree_util.tree_map(lambda a: a[0], cases_from_unit(q_one[None], box, setup))
-    metrics, _ = _run_case(st, init, dyn, case)
+    metrics, _ = run_case(static, init_trajectory, traced, case)
     return metrics.rms_e, metrics.status
 
 
-def _with_config(dyn, config):
-    return dyn if config is None else dyn._replace(config=config)  # None: a law without variants
+def _with_config(traced, config):
+    return traced if config is None else traced._replace(config=config)  # None: a law without variants
 
 
-def _over_starts(one, mesh, dyn, configs, box, setup, q):
+def _over_starts(one, mesh, traced, configs, box, setup, q):
     """one(loop inputs, box, setup, point (6,)) over (n_c, n, 6) points, row c on controller configs[c].
 
     The starts (axis 1) are split over mesh's devices, one program each (:func:`~ehs_jax.per_device`).
     """
-    def run(dyn, configs, box, setup, q):
+    def run(traced, configs, box, setup, q):
         def family(config, q_c):
-            d = _with_config(dyn, config)
+            d = _with_config(traced, config)
             return jax.vmap(lambda x: one(d, box, setup, x))(q_c)
 
         return jax.vmap(family)(configs, q)
 
-    return per_device(run, mesh, shared=4, axis=1)(dyn, configs, box, setup, q)
+    return per_device(run, mesh, shared=4, axis=1)(traced, configs, box, setup, q)
 
 
-def _forward_impl(st, init, mesh, dyn, configs, box, setup, q):
+def _forward_impl(static, init_trajectory, mesh, traced, configs, box, setup, q):
     """(n_c, n, 6) points -> (rms_e, status), each (n_c, n); row c runs controller configs[c]."""
-    return _over_starts(functools.partial(_rms, st, init), mesh, dyn, configs, box, setup, q)
+    return _over_starts(functools.partial(_rms, static, init_trajectory), mesh, traced, configs, box, setup, q)
 
 
-def _value_and_grad_impl(st, init, mesh, dyn, configs, box, setup, q):
+def _value_and_grad_impl(static, init_trajectory, mesh, traced, configs, box, setup, q):
     """(n_c, n, 6) points -> (rms_e (n_c, n), status (n_c, n), d rms_e / d q (n_c, n, 6)), forward mode."""
     def one(d, box, setup, q_one):
         eye = jnp.eye(N_SEARCH, dtype=q_one.dtype)
         value, tangent, status = jax.vmap(
-            lambda t: jax.jvp(lambda x: _rms(st, init, d, box, setup, x), (q_one,), (t,), has_aux=True),
+            lambda t: jax.jvp(lambda x: _rms(static, init_trajectory, d, box, setup, x), (q_one,), (t,), has_aux=True),
             out_axes=(None, 0, None))(eye)
         return value, status, tangent
 
-    return _over_starts(one, mesh, dyn, configs, box, setup, q)
+    return _over_starts(one, mesh, traced, configs, box, setup, q)
 
 
 # Module-level, with only the loop's structure and the devices static: the ARC
@@ -222,8 +220,8 @@ def _family(controllers) -> tuple[list, Any, Any]:
     return names, resolved[0][0], configs
 
 
-def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
-                      learning_rate: float = 0.05, gains=None, setup: Benchmark | None = None,
+def worst_case_search(key: ArrayLike, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
+                      learning_rate: float = 0.05, gains=None, setup: Setup | None = None,
                       scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
                       solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
                       dt: float | None = None, max_steps: int = DEFAULT_MAX_STEPS,
@@ -257,16 +255,16 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
             raise ValueError(f"{name} must be a positive int, got {value!r}")
     names, prepared, configs = _family(controller)
     n_c = len(names)
-    setup = default_benchmark() if setup is None else setup
+    setup = default_setup() if setup is None else setup
     box = _default_box(setup) if box is None else box
     k_start, k_random = jax.random.split(key)
     dtype = jnp.result_type(float)
     q0 = jax.random.uniform(k_start, (n_starts, N_SEARCH), dtype=dtype)
-    st, init, dyn = prepare_batch(cases_from_unit(q0, box, setup), prepared,
+    static, init_trajectory, traced = prepare_batch(cases_from_unit(q0, box, setup), prepared,
                                   gains=gains, setup=setup, scenario=scenario, t_final=t_final, t_settle=t_settle,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps, adjoint="forward")
     q = jnp.broadcast_to(q0, (n_c, n_starts, N_SEARCH))
-    mesh, put, shared = _lanes(n_starts, (dyn, configs, box, setup), devices)
+    mesh, put, shared = _lanes(n_starts, (traced, configs, box, setup), devices)
 
     opt = optax.adam(learning_rate)
     opt_state = opt.init(q)
@@ -274,7 +272,7 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     start = time.perf_counter()
     bar = progress_bar(n_iters + 1, f"worst-case search {'+'.join(names)}", progress)
     for it in range(n_iters + 1):
-        value, status, grad = fetch(_value_and_grad(st, init, mesh, *shared, put(q)))
+        value, status, grad = fetch(_value_and_grad(static, init_trajectory, mesh, *shared, put(q)))
         history.append(value)
         statuses.append(status)
         points.append(np.asarray(q))
@@ -293,8 +291,8 @@ def worst_case_search(key: Array, controller="arc", *, n_starts: int = 16, n_ite
     n_random = n_starts * (n_iters + 1)
     start = time.perf_counter()
     q_random = jax.random.uniform(k_random, (n_random, N_SEARCH), dtype=dtype)
-    mesh_r, put_r, shared_r = _lanes(n_random, (dyn, configs, box, setup), devices)
-    random_rms, random_status = fetch(_forward(st, init, mesh_r, *shared_r,
+    mesh_r, put_r, shared_r = _lanes(n_random, (traced, configs, box, setup), devices)
+    random_rms, random_status = fetch(_forward(static, init_trajectory, mesh_r, *shared_r,
                                                put_r(jnp.broadcast_to(q_random, (n_c,) + q_random.shape))))
     random_s = time.perf_counter() - start
 

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import enum
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+from jax import Array
+from jax.typing import ArrayLike
 __all__ = ["Status", "CaseMetrics", "Solution", "diverged", "failed"]
-
-Array = Any
 
 
 class Status(enum.IntFlag):
@@ -37,7 +37,7 @@ class Status(enum.IntFlag):
     Newton iteration did not converge): also the integrator's, not the loop's."""
     CHAMBER_EMPTY = 16
     """A chamber of the two-chamber cylinder emptied at a step: its volume
-    fell to 1 % of its volume at the centre (``ehs_jax.loop.EMPTY_FRACTION``),
+    fell to 1 % of its volume at the centre (``ehs_jax.simulation.EMPTY_FRACTION``),
     the piston having run through the end of its stroke into the dead volume,
     where beta/V_i, hence the loop's stiffness, grows without bound.  The run
     stops as a diverged one (DIVERGED is set too)."""
@@ -46,12 +46,12 @@ class Status(enum.IntFlag):
 _FAILED = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
 
 
-def diverged(status: Array) -> Array:
+def diverged(status: ArrayLike) -> Array:
     """Bool per case of int32 :class:`Status` bits (NumPy or JAX): the closed loop diverged."""
     return (status & int(Status.DIVERGED)) != 0
 
 
-def failed(status: Array) -> Array:
+def failed(status: ArrayLike) -> Array:
     """Bool per case: the run did not reach t_final (DIVERGED, MAX_STEPS or STEP_FAILED)."""
     return (status & _FAILED) != 0
 
