@@ -39,10 +39,10 @@ from .plant import FRICTION_MODELS, friction, load_flow, load_flow_gain, plant_r
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
 from .simulation import (PLANTS, STATE_SCALES, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status,
                          closed_loop_ode, rms, simulate)
-from .studies import (COMPARED_CONTROLLERS, DISTURBANCE_KINDS, MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult,
-                      Cases, CylinderSpreads, Pilot, Scenario, SearchBox, Setup, Spreads, WorstCase,
+from .studies import (COMPARED_CONTROLLERS, CONTROLLER_COLORS, DISTURBANCE_KINDS, MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult,
+                      Cases, CylinderSpreads, PairedComparison, Pilot, Scenario, SearchBox, Setup, Spreads, WorstCase,
                       broadcast_cylinder, case_count, cases_from_unit, compare_controllers, comparison_metrics,
-                      counted_current, default_setup, plot_envelopes, plot_metric_cdf, plot_theta_envelopes,
+                      counted_current, default_setup, paired_comparison, plot_envelopes, plot_metric_cdf, plot_theta_envelopes,
                       plot_V4_bound, prepare_batch, run_batch, sample_cases, summarize, worst_case_search)
 from .tuning import (GRADIENT_MODES, REVERSE_FROM_CASES, TUNING, GainSpace, LossProgram, PeakScreen, TuneLoss,
                      TuneResult, Validation, back_off, gain_space, gains_from_dict, gains_to_dict, heldout_summary,
@@ -75,7 +75,8 @@ __all__ = [
     "CylinderSpreads", "sample_cases", "DISTURBANCE_KINDS", "case_count", "broadcast_cylinder", "run_batch",
     "prepare_batch", "BatchResult", "summarize", "UNROLL_CASE_STEPS", "Pilot", "SearchBox", "WorstCase",
     "worst_case_search", "cases_from_unit", "COMPARED_CONTROLLERS", "comparison_metrics", "compare_controllers",
-    "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound",
+    "paired_comparison", "PairedComparison",
+    "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound", "CONTROLLER_COLORS",
     # tuning
     "tune", "TuneResult", "TuneLoss", "PeakScreen", "GainSpace", "gain_space", "TUNING", "tuning_cases",
     "LossProgram", "loss_program", "GRADIENT_MODES", "REVERSE_FROM_CASES", "Validation", "back_off",

@@ -75,17 +75,33 @@ def _save_dt(t_final: float, scenario: ej.Scenario, points: int = 200) -> float:
     return every * scenario.control_dt
 
 
-def _search_groups(controllers) -> list[list[str]]:
-    """The ARC family searched together in one compiled program (same starts), PID alone."""
+def _search_groups(controllers, *, shared_gains: bool = True) -> list[list[str]]:
+    """The ARC family searched together in one compiled program (same starts), PID alone.
+
+    The family shares one program only where it shares its gains (the defaults); at
+    tuned gains each controller is searched alone, from the same starts.
+    """
+    if not shared_gains:
+        return [[c] for c in controllers]
     family = [c for c in controllers if c != "pid"]
     return [g for g in (family, ["pid"] if "pid" in controllers else []) if g]
 
 
-def _at_reference(cases, idx, controller, setup, scenario, t_final, t_settle, block: int = 16):
+def tuned_gains(tuned_dir: Path, scenario: str, controllers) -> dict:
+    """{controller: gains} tuned in ``scenario`` (``TUNED_DIR/<scenario>/<controller>_gains.json``)."""
+    paths = {c: tuned_dir / scenario / f"{c}_gains.json" for c in controllers}
+    missing = [str(path) for path in paths.values() if not path.exists()]
+    if missing:
+        raise SystemExit(f"--gains tuned needs the tuned gains of every controller: missing {missing} "
+                         "(experiments/campaign.py writes them)")
+    return {c: ej.load_gains(path) for c, path in paths.items()}
+
+
+def _at_reference(cases, idx, controller, gains, setup, scenario, t_final, t_settle, block: int = 16):
     """The metrics of cases[idx] re-run under the tight reference, (len(idx),) leaves."""
     # padded to whole blocks (repeats of the cases): one compiled shape for any count
     padded = np.resize(idx, -(-idx.size // block) * block)
-    again = ej.run_batch(cases.take(padded), controller, setup=setup, scenario=scenario, t_final=t_final,
+    again = ej.run_batch(cases.take(padded), controller, gains=gains, setup=setup, scenario=scenario, t_final=t_final,
                          t_settle=t_settle, chunk_size=block, **REFERENCE)
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[:idx.size], again.metrics)
 
@@ -94,7 +110,7 @@ def _has(status: np.ndarray, flag: ej.Status) -> np.ndarray:
     return (status & int(flag)) != 0
 
 
-def _recheck_diverged(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
+def _recheck_diverged(cases, res, controller, gains, setup, scenario, t_final, t_settle) -> dict:
     """Re-run a controller's failed cases under the tight reference: integrator artefact or instability.
 
     A case that used up its step budget at the force limit is not re-run: |P_L| at the stall
@@ -109,13 +125,13 @@ def _recheck_diverged(cases, res, controller, setup, scenario, t_final, t_settle
     out = {"n": int(failed.sum()), "rechecked": int(idx.size), "force_limited_max_steps": int(stuck_at_limit.sum()),
            "reference": REFERENCE, "still_diverged": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
     if idx.size:
-        again = _at_reference(cases, idx, controller, setup, scenario, t_final, t_settle)
+        again = _at_reference(cases, idx, controller, gains, setup, scenario, t_final, t_settle)
         out["still_diverged"] = int(np.sum(again.diverged))
         out["max_steps_at_reference"] = int(np.sum(_has(again.status, ej.Status.MAX_STEPS)))
     return out
 
 
-def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle) -> dict:
+def _theorem1a_check(cases, res, controller, gains, setup, scenario, t_final, t_settle) -> dict:
     """Theorem 1 A over a study: V4 <= bound (54) on every case where its assumptions hold.
 
     The matched scenario samples theta in Omega_theta, |d~| <= delta_d (friction gap included) and
@@ -133,9 +149,30 @@ def _theorem1a_check(cases, res, controller, setup, scenario, t_final, t_settle)
                         "failed": int(np.sum(np.asarray(res.metrics.failed)))},
            "n_over": int(over.size), "over_cases": over.tolist(), "reference": REFERENCE, "still_violated": 0}
     if over.size:
-        again = _at_reference(cases, over, controller, setup, scenario, t_final, t_settle)
+        again = _at_reference(cases, over, controller, gains, setup, scenario, t_final, t_settle)
         out["ratio_at_reference"] = again.max_V4_ratio.tolist()
         out["still_violated"] = int(np.sum((again.status == 0) & (again.max_V4_ratio > 1.0)))
+    return out
+
+
+def _paired(per_case: dict, controllers, gain_sets) -> dict:
+    """Paired comparisons of held-out rms_e over the same cases (ej.paired_comparison; 95 % BCa intervals).
+
+    ARC against each other controller at each gain set, and each controller's
+    tuned gains against its defaults; over the cases that neither run failed.
+    """
+    out = {}
+    for g in gain_sets:
+        if "arc" not in controllers:
+            break
+        a, ok_a = per_case[(g, "arc")]
+        out[f"arc_vs_{g}"] = {c: ej.paired_comparison(a, b, valid=ok_a & ok_b).as_dict()
+                              for c in controllers if c != "arc" for b, ok_b in [per_case[(g, c)]]}
+    if len(gain_sets) == 2:
+        out["tuned_vs_default"] = {}
+        for c in controllers:
+            (t, ok_t), (d, ok_d) = per_case[("tuned", c)], per_case[("default", c)]
+            out["tuned_vs_default"][c] = ej.paired_comparison(t, d, valid=ok_t & ok_d).as_dict()
     return out
 
 
@@ -152,35 +189,36 @@ def _table(name: str, rows: dict) -> None:
               f"{r['force_limited']:9d} {fmt(wc['rms_e']):>10} {fmt(wc['ratio_to_random'], 1):>9}")
 
 
-def _figures(out: Path, scenario: str, results: dict, cases) -> list[Path]:
+def _figures(out: Path, scenario: str, results: dict, cases, tag: str = "") -> list[Path]:
     paths = []
     fig = ej.plot_envelopes({LABELS[c]: r for c, r in results.items()})
     fig.axes[0].set_title(f"{scenario}: |e| and u, p5-p95 over {cases.n} cases", fontsize=10)
     fig.tight_layout()
-    paths.append(out / f"envelopes_{scenario}.png")
+    paths.append(out / f"envelopes_{scenario}{tag}.png")
     save_figure_atomic(fig, paths[-1], dpi=100)
     fig = ej.plot_theta_envelopes(results["arc"], cases)
     fig.axes[0].set_title(f"{scenario}: ARC estimates against the true parameters", fontsize=10)
     fig.tight_layout()
-    paths.append(out / f"theta_{scenario}.png")
+    paths.append(out / f"theta_{scenario}{tag}.png")
     save_figure_atomic(fig, paths[-1], dpi=100)
     fig = ej.plot_V4_bound({LABELS[c]: results[c] for c in ("arc", "drc")})
     fig.axes[0].set_title(f"{scenario}: V4 against the Theorem 1 A bound", fontsize=10)
     fig.tight_layout()
-    paths.append(out / f"V4_{scenario}.png")
+    paths.append(out / f"V4_{scenario}{tag}.png")
     save_figure_atomic(fig, paths[-1], dpi=100)
     plt.close("all")
     return paths
 
 
-def _save_scenario(args, s_name, results, cases, t_settle, report) -> list:
+def _save_scenario(args, s_name, results, cases, t_settle, report, tag: str = "") -> list:
     """One scenario's figures, and the JSON so far (a long run interrupted later keeps what it finished)."""
-    figures = _figures(args.out, s_name, results, cases) if {"arc", "drc"} <= set(results) else []
+    figures = _figures(args.out, s_name, results, cases, tag) if {"arc", "drc"} <= set(results) else []
     fig, ax = plt.subplots(figsize=(6, 4))
     ej.plot_metric_cdf({LABELS[c]: r for c, r in results.items()}, ax=ax,
-                       title=f"{s_name}: rms tracking error after {t_settle:g} s, {args.cases} cases")
+                       title=f"{s_name}{' (tuned gains)' if tag else ''}: rms tracking error after {t_settle:g} s, "
+                             f"{args.cases} cases")
     fig.tight_layout()
-    figures.append(args.out / f"cdf_{s_name}.png")
+    figures.append(args.out / f"cdf_{s_name}{tag}.png")
     save_figure_atomic(fig, figures[-1], dpi=100)
     plt.close(fig)
     write_json_atomic(args.out / "robustness.json", report)
@@ -202,6 +240,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--search-scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS),
                     help="scenarios that get a worst-case search (worst_case is null in the others)")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    ap.add_argument("--gains", choices=("default", "tuned", "both"), default="default",
+                    help="each controller at its default gains, at the gains tuned in the scenario studied, or both")
+    ap.add_argument("--tuned-dir", type=Path, default=Path("results/campaign"),
+                    help="the tuned gains: TUNED_DIR/<scenario>/<controller>_gains.json (experiments/campaign.py)")
     ej.distributed.add_arguments(ap)
     args = ap.parse_args(argv)
     if args.cases < 1:
@@ -214,6 +256,9 @@ def main(argv=None) -> dict:
     iters = args.search_iters or (5 if big else 2)
     t_settle = min(args.t_settle, args.t_final / 2)
     setup = ej.default_setup()
+    gain_sets = ("default", "tuned") if args.gains == "both" else (args.gains,)
+    tuned = ({s: tuned_gains(args.tuned_dir, s, args.controllers) for s in args.scenarios}
+             if "tuned" in gain_sets else {})
     key_cases, key_search = jax.random.split(jax.random.key(args.seed))
     cases = ej.sample_cases(key_cases, args.cases, model=setup.model, bounds=setup.bounds)
 
@@ -224,7 +269,10 @@ def main(argv=None) -> dict:
         "sample_cases": "ej.sample_cases(key, n): theta uniform over Omega_theta, d~ mixed constant/sinusoid/"
                         "multisine in 2-20 rad/s with sum|a| < delta_d - max(F_brk, Fc) theta1max, x0 uniform +-(2 mm, "
                         "0.02 m/s, 0.2 MPa), theta_hat(0) uniform over Omega_theta",
-        "gains": "ej.ARCGains() (design notes), ej.PIDGains()",
+        "gains": {"default": "ej.ARCGains() (design notes), ej.PIDGains()",
+                  **({"tuned": {s: {c: ej.gains_to_dict(g) for c, g in gs.items()} for s, gs in tuned.items()},
+                      "tuned_dir": str(args.tuned_dir)} if tuned else {})},
+        "gain_sets": list(gain_sets),
         "scenarios": {k: SCENARIOS[k]._asdict() for k in args.scenarios},
         "cylinder": {"nominal": params_to_dict(ej.CylinderParams()),
                      "spreads": ej.CylinderSpreads()._asdict()},
@@ -246,43 +294,54 @@ def main(argv=None) -> dict:
     for s_name in args.scenarios:
         scenario = SCENARIOS[s_name]
         save_dt = _save_dt(args.t_final, scenario)
-        results, rows = {}, {}
-        for c in args.controllers:
-            res = ej.run_batch(cases, c, setup=setup, scenario=scenario, t_final=args.t_final, t_settle=t_settle,
-                               chunk_size=args.chunk, save_dt=save_dt, fields=("e", "u", "theta_hat", "V4"),
-                               progress=True)
-            summary = res.summary()
-            rows[c] = {**{k: summary[k] for k in SUMMARY}, "diverged": summary["diverged"],
-                       "force_limited": summary["force_limited"], "worst_case": None, "wall_s": res.wall_s,
-                       "diverged_recheck": _recheck_diverged(cases, res, c, setup, scenario, args.t_final, t_settle)}
-            if s_name == "matched" and c in ("arc", "drc"):
-                check = _theorem1a_check(cases, res, c, setup, scenario, args.t_final, t_settle)
-                rows[c]["theorem1a"] = check
-                print(f"{c}: Theorem 1 A on {check['n_clean']} clean cases, worst V4/bound "
-                      f"{check['worst_clean_ratio']}, {check['n_over']} over 1, {check['still_violated']} still "
-                      f"over at the reference")
-                violated.append((c, check["still_violated"]))
-            results[c] = res
-        if s_name in args.search_scenarios:
-            for group in _search_groups(args.controllers):
-                found = ej.worst_case_search(key_search, group, setup=setup, scenario=scenario,
-                                             t_final=args.t_final, t_settle=t_settle, n_starts=starts,
-                                             n_iters=iters, progress=True)
-                for c, wc in found.items():
-                    rows[c]["worst_case"] = wc.as_dict()
-        report["scenarios"][s_name] = {"controllers": rows, "save_dt": save_dt}
-        _table(s_name, rows)
-        report["wall_s"] = time.perf_counter() - t_start
-        report["complete"] = s_name == args.scenarios[-1]
-        if main_process:  # one writer across processes: every process holds the same results
-            figures += _save_scenario(args, s_name, results, cases, t_settle, report)
-        del results
+        report["scenarios"][s_name] = {"save_dt": save_dt}
+        per_case = {}  # (gain set, controller): (rms_e, finished) per case, for the paired comparisons
+        for gain_set in gain_sets:
+            at = {c: tuned[s_name][c] for c in args.controllers} if gain_set == "tuned" else {}
+            results, rows = {}, {}
+            for c in args.controllers:
+                res = ej.run_batch(cases, c, gains=at.get(c), setup=setup, scenario=scenario, t_final=args.t_final,
+                                   t_settle=t_settle, chunk_size=args.chunk, save_dt=save_dt,
+                                   fields=("e", "u", "theta_hat", "V4"), progress=True)
+                summary = res.summary()
+                rows[c] = {**{k: summary[k] for k in SUMMARY}, "diverged": summary["diverged"],
+                           "force_limited": summary["force_limited"], "worst_case": None, "wall_s": res.wall_s,
+                           "diverged_recheck": _recheck_diverged(cases, res, c, at.get(c), setup, scenario,
+                                                                 args.t_final, t_settle)}
+                if s_name == "matched" and c in ("arc", "drc"):
+                    check = _theorem1a_check(cases, res, c, at.get(c), setup, scenario, args.t_final, t_settle)
+                    rows[c]["theorem1a"] = check
+                    print(f"{c} ({gain_set} gains): Theorem 1 A on {check['n_clean']} clean cases, worst V4/bound "
+                          f"{check['worst_clean_ratio']}, {check['n_over']} over 1, {check['still_violated']} still "
+                          f"over at the reference")
+                    violated.append((c, gain_set, check["still_violated"]))
+                results[c] = res
+                per_case[(gain_set, c)] = (np.asarray(res.metrics.rms_e), ~np.asarray(res.metrics.failed))
+            if s_name in args.search_scenarios:
+                for group in _search_groups(args.controllers, shared_gains=gain_set == "default"):
+                    found = ej.worst_case_search(key_search, group, gains=at.get(group[0]), setup=setup, scenario=scenario,
+                                                 t_final=args.t_final, t_settle=t_settle, n_starts=starts,
+                                                 n_iters=iters, progress=True)
+                    for c, wc in found.items():
+                        rows[c]["worst_case"] = wc.as_dict()
+            key = "controllers" if gain_set == "default" else "tuned_controllers"
+            report["scenarios"][s_name][key] = rows
+            _table(f"{s_name} ({gain_set} gains)", rows)
+            report["wall_s"] = time.perf_counter() - t_start
+            report["complete"] = s_name == args.scenarios[-1] and gain_set == gain_sets[-1]
+            if main_process:  # one writer across processes: every process holds the same results
+                figures += _save_scenario(args, s_name, results, cases, t_settle, report,
+                                          tag="" if gain_set == "default" else "_tuned")
+            del results
+        report["scenarios"][s_name]["paired"] = _paired(per_case, args.controllers, gain_sets)
+        if main_process:
+            write_json_atomic(args.out / "robustness.json", report)
     if not main_process:
         return report
     print(f"\nwrote {args.out / 'robustness.json'} and {len(figures)} figures in {report['wall_s']:.0f} s")
-    broken = [(c, n) for c, n in violated if n]
+    broken = [(c, g, n) for c, g, n in violated if n]
     if broken:
-        raise SystemExit(f"Theorem 1 A violated on clean matched cases (controller, count): {broken}")
+        raise SystemExit(f"Theorem 1 A violated on clean matched cases (controller, gains, count): {broken}")
     return report
 
 

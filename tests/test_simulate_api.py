@@ -203,3 +203,16 @@ def test_a_fixed_step_object_runs_as_rk4_does(model, gains, bounds):
     np.testing.assert_array_equal(by_name.x, by_object.x)
     np.testing.assert_array_equal(by_name.metrics.rms_e, by_object.metrics.rms_e)
 
+
+def test_compare_controllers_runs_the_given_gains_and_refuses_strangers():
+    stiff = ej.replace(ej.PIDGains(), kp=2 * ej.PIDGains().kp)
+    runs = ej.compare_controllers(controllers=("pid",), t_final=0.05, solver="rk4")
+    tuned = ej.compare_controllers(controllers=("pid",), gains={"pid": stiff}, t_final=0.05, solver="rk4")
+    direct = ej.simulate(*(lambda s: (s.plant, s.model))(ej.default_setup()), stiff, None, ej.default_setup().ref,
+                         t_final=0.05, solver="rk4", dt=ej.default_setup().dt, controller="pid",
+                         theta_hat0=ej.default_setup().theta_hat0, disturbance=ej.default_setup().disturbance,
+                         t_settle=0.025, save_dt=1e-3)
+    assert float(tuned["pid"][1]["rms_e"]) == float(direct.metrics.rms_e)
+    assert float(tuned["pid"][1]["rms_e"]) != float(runs["pid"][1]["rms_e"])
+    with pytest.raises(ValueError, match="not among the compared"):
+        ej.compare_controllers(controllers=("pid",), gains={"arc": ej.ARCGains()}, t_final=0.05)

@@ -298,3 +298,29 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert ej.gains_to_dict(picked.gains) == ej.gains_to_dict(res.gains_at(picked.step))
     assert ej.select_validated(res, val, n_best=1, u_limit=1e-9, **kw).gains is None
 
+
+@jax.jit
+def _law_at_a_generic_state(gains, variant):
+    model = ej.PlantParams()
+    th = ej.theta_from_plant(ej.replace(model, m=55.0), 1.0)
+    return ej.arc_control(jnp.array([0.01, 0.05, 2e6, 1e-5]), 1e-4, th, jnp.array([0.02, 0.1, -0.3, 2.0, -5.0]),
+                          model, gains, ej.Bounds(), variant)[:2]
+
+
+@pytest.mark.parametrize("controller", ["arc", "drc", "ac", "nominal", "arc-practical"])
+def test_the_default_space_holds_exactly_the_gains_the_variant_reads(controller, gains):
+    # independent of the rule: a gain is read iff perturbing it moves u or theta_hat_dot at a generic state
+    _, variant = ej.resolve_controller(controller)
+    variant = jax.tree_util.tree_map(jnp.asarray, variant)
+    base = jax.tree_util.tree_map(jnp.asarray, gains)  # one leaf type for every call: one compilation
+    u0, thd0 = _law_at_a_generic_state(base, variant)
+
+    def reads(name):
+        value = getattr(base, name)
+        moved = jnp.where(value == 0, jnp.asarray(ej.ARC_TUNABLE[name][0]), 1.5 * value)  # kI starts at 0
+        u, thd = _law_at_a_generic_state(ej.replace(base, **{name: moved}), variant)
+        return bool(u != u0) or bool(jnp.any(thd != thd0))
+
+    candidates = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma", "k2s", "k3s",
+                  "k4s")
+    assert set(ej.gain_space(controller).names) == {n for n in candidates if reads(n)}

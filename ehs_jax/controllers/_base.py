@@ -13,7 +13,8 @@ runs, tuning and the worst-case search read only what the protocol says:
   filter (Lemma 4), whose initial planning error makes V4(0) = 0;
 - ``has_lyapunov``: V4 and Theorem 1 A's bound (48) are defined for it;
 - ``tunable``, ``default_tuned``: the gains :func:`~ehs_jax.tune` may tune,
-  each with the scale it is tuned around and whether it is tuned in log.
+  each with the scale it is tuned around and whether it is tuned in log
+  (``tuned_by_default(variant)``: those a variant of the law reads).
 
 :class:`ARCLaw` (the paper's law and its family) and :class:`PIDLaw` (the
 industrial baseline) implement it; a new law subclasses :class:`Controller`
@@ -72,6 +73,14 @@ class Controller(abc.ABC):
     tuned around, and whether it is tuned as log(g / scale) (else linearly, g = scale p with p >= 0)."""
     default_tuned: ClassVar[tuple] = ()
     """The names of ``tunable`` tuned when none are given."""
+
+    def tuned_by_default(self, variant) -> tuple:
+        """The gains :func:`~ehs_jax.gain_space` tunes when none are named, for this variant of the law.
+
+        The default is ``default_tuned``; a family of laws leaves out the
+        gains a variant never reads (they are structurally zero in it).
+        """
+        return self.default_tuned
 
     @abc.abstractmethod
     def control(self, x: Array, xi: Array, theta_hat: Array, r: Array, *, model, gains, bounds, variant,

@@ -52,6 +52,23 @@ class ARCLaw(Controller):
     def default_gains(self, setup):
         return setup.gains
 
+    def tuned_by_default(self, variant) -> tuple:
+        """ARC's default gains, less those the variant never reads, plus k2s-k4s where it reads them.
+
+        Without adaptation (DRC, nominal) theta_hat stays put, so gamma is not
+        read; without the theoretical robust feedback (AC, nominal,
+        ARC-practical) eps2-eps4 are not; the practical robust feedback
+        (ARC-practical) reads k2s-k4s instead.
+        """
+        v = ARC if variant is None else variant
+        drop = set()
+        if float(v.adaptation) == 0.0:
+            drop.add("gamma")
+        if float(v.theory_robust) == 0.0:
+            drop |= {"eps2", "eps3", "eps4"}
+        names = tuple(n for n in self.default_tuned if n not in drop)
+        return names + (("k2s", "k3s", "k4s") if float(v.practical_robust) != 0.0 else ())
+
 
 @dataclasses.dataclass(frozen=True)
 class PIDLaw(Controller):

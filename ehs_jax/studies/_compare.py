@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -28,10 +28,14 @@ def comparison_metrics(sol: Solution) -> dict[str, Any]:
 
 
 def compare_controllers(setup: Setup | None = None, controllers=COMPARED_CONTROLLERS, *,
-                        t_final: float | None = None, solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL,
+                        gains: Mapping[str, Any] | None = None, t_final: float | None = None, solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL,
                         atol: float = DEFAULT_ATOL, dt: float | None = None, plant_friction: str = "stribeck",
                         save_dt: float = 1e-3, progress=None):
-    """Simulate each controller on one setup (default :func:`~ehs_jax.default_setup`), at its default gains.
+    """Simulate each controller on one setup (default :func:`~ehs_jax.default_setup`).
+
+    ``gains`` maps a controller's name to the gains it runs at (e.g. tuned
+    ones, :func:`~ehs_jax.load_gains`); the others run at their
+    ``default_gains(setup)``.
 
     Returns {name: (Solution, metrics)} with metrics of :func:`comparison_metrics`;
     the numerics are :func:`~ehs_jax.simulate`'s ("rk4" without dt takes the
@@ -42,11 +46,16 @@ def compare_controllers(setup: Setup | None = None, controllers=COMPARED_CONTROL
     t_final = setup.t_final if t_final is None else t_final
     t_settle = min(setup.t_settle, t_final / 2)
     dt = fixed_step_dt(solver, dt, setup.dt)
+    gains = dict(gains or {})
+    unknown = sorted(set(gains) - set(controllers))
+    if unknown:
+        raise ValueError(f"gains given for {unknown}, which are not among the compared controllers {list(controllers)}")
     out = {}
     names = controllers if progress is None else progress(controllers)
     for name in names:
         law, _ = resolve_controller(name)
-        sol = simulate(setup.plant, setup.model, law.default_gains(setup), setup.bounds if law.uses_bounds else None,
+        run_gains = gains[name] if name in gains else law.default_gains(setup)
+        sol = simulate(setup.plant, setup.model, run_gains, setup.bounds if law.uses_bounds else None,
                        setup.ref, t_final=t_final, theta_hat0=setup.theta_hat0,
                        solver=solver, rtol=rtol, atol=atol, dt=dt, disturbance=setup.disturbance, controller=name,
                        plant_friction=plant_friction, t_settle=t_settle, save_dt=save_dt)

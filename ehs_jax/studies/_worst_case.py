@@ -122,6 +122,8 @@ class WorstCase(NamedTuple):
                 "random_worst_rms_e": finite(self.random_worst), "ratio_to_random": finite(self.ratio),
                 "random_diverged": self.random_diverged,
                 "n_simulations": self.n_simulations, "best_initial_rms_e": finite(np.nanmax(self.history[0])),
+                # the search's budget against what it found: after k ascent steps, (k + 1) n_starts simulations
+                "max_rms_e_by_iteration": [finite(np.nanmax(h)) for h in self.history],
                 "search_s": self.search_s, "random_s": self.random_s}
 
 

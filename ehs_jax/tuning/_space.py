@@ -86,16 +86,17 @@ def gain_space(controller="arc", *, params=None, freeze=(), scales: dict | None 
     from its ``tunable`` table.
 
     Args:
-      params: the gains to tune (default the controller's ``default_tuned``:
-        ARC's kp, kI, k2-k4, w2-w4, eps2-eps4 and gamma; PID's kp, ki, kd,
-        kff); ``filter_pole`` and the practical robust gains k2s-k4s may be
-        added for ARC.
+      params: the gains to tune (default the controller's
+        ``tuned_by_default(variant)``: ARC's kp, kI, k2-k4, w2-w4, eps2-eps4
+        and gamma, less what a variant of the ARC family never reads (DRC:
+        gamma; AC: eps2-eps4; ARC-practical: eps2-eps4, plus k2s-k4s); PID's
+        kp, ki, kd, kff); ``filter_pole`` may be added for the ARC family.
       freeze: names removed from ``params``.
       scales: {name: scale} overriding the default scale (the magnitude around
         which a gain is tuned).
     """
-    law, _ = resolve_controller(controller)
-    table, default = law.tunable, law.default_tuned
+    law, variant = resolve_controller(controller)
+    table, default = law.tunable, law.tuned_by_default(variant)
     names = tuple(default if params is None else params)
     for name in (*names, *freeze, *(scales or {})):
         if name not in table:

@@ -1,0 +1,232 @@
+"""The comparison a referee asks for: every controller tuned by the same machinery, in the matched and the realistic loop.
+
+    python experiments/campaign.py [--out results/campaign] [--scenarios matched realistic] [sizes ...]
+
+For each scenario (``ej.MATCHED``: the paper's assumptions; ``ej.REALISTIC``:
+the two-chamber cylinder, full-order valve, 2 kHz ZOH, noise, 30 mA clip) and
+each controller (ARC, DRC, AC, ARC-practical, PID):
+
+1. **Tune** with ``ej.tune`` from the controller's starting gains, with the
+   same loss, peak screen, budget (steps x cases), training key stream,
+   validation batch and selection rule (``ej.select_validated``, else
+   ``ej.back_off``) for every controller.  The space is the controller's
+   default one (``ej.gain_space``): the gains a variant never reads stay out
+   of it.  The ARC family starts from the design notes' gains with the
+   initialization filter's pole at --filter-pole; PID from ``ej.PIDGains()``.
+   One rule for every controller: where the starting gains already fail on
+   validation cases, a training batch may keep up to a quarter of its cases
+   failed and validation tolerates as many failures as the start
+   (``allow_diverged="start"``); otherwise none.
+2. **Held out**: the same held-out cases (a key disjoint from training) for
+   every controller, at its default gains and at the gains tuned in either
+   loop, simulated in both loops (the transfer of tuned gains).
+3. **Statistics**: ARC against every other controller, and tuned against
+   default gains, as paired bootstrap intervals of the held-out mean rms
+   error over the same cases (``ej.paired_comparison``).
+4. **Figures**: per scenario, each controller's CDF of held-out rms error at
+   default (dashed) and tuned gains (solid), one colour per controller.
+
+Writes OUT/<scenario>/<controller>_gains.json (``ej.load_gains``),
+OUT/campaign.json (every number, with the wall time of each part) and
+OUT/cdf_<scenario>.png.  The robustness study at default and tuned gains is
+``experiments/robustness.py --gains both --tuned-dir OUT``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import ehs_jax as ej
+
+ej.use_host_devices()  # before JAX starts: shard the cases over every core (an XLA_FLAGS setting wins)
+ej.enable_x64()
+ej.use_compilation_cache()  # a re-run loads its compiled programs from disk
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+import numpy as np  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+
+CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
+LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "arc-practical": "ARC-practical", "pid": "PID"}
+SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
+FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
+"""Fractions of the tuned step (in the tuning space) the back-off tries, largest first."""
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _fmt(value, scale: float) -> str:
+    return "-" if value is None else f"{value * scale:.4g}"
+
+
+def _starting_gains(controller: str, setup: ej.Setup, filter_pole: float):
+    law, _ = ej.resolve_controller(controller)
+    gains = law.default_gains(setup)
+    return ej.replace(gains, filter_pole=filter_pole) if isinstance(gains, ej.ARCGains) else gains
+
+
+def _evaluate(cases, controller, gains, scenario, t_final, chunk) -> tuple[dict, np.ndarray, np.ndarray]:
+    """(held-out summary, rms_e per case, finished per case)."""
+    res = ej.run_batch(cases, controller, gains=gains, scenario=scenario, t_final=t_final, chunk_size=chunk,
+                       progress=True)
+    summary = ej.heldout_summary(res.metrics)
+    summary["wall_s"] = res.wall_s
+    return summary, np.asarray(res.metrics.rms_e), ~np.asarray(res.metrics.failed)
+
+
+def _tune(controller, start, scenario, validation, args, key):
+    """(gains, record) of one controller tuned in one scenario."""
+    t0 = time.perf_counter()
+    # the one tolerance rule: a start that already fails on validation cases may keep failing
+    at_start, _, finished = _evaluate(validation, controller, start, scenario, args.t_final, args.chunk)
+    fails_at_start = int((~finished).sum())
+    allowed = "start" if fails_at_start else "none"
+    screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
+                            weight=args.peak, pressure_limit=args.pressure_limit)
+              if args.screen_cases else None)
+    res = ej.tune(key, controller, gains=start, scenario=scenario, n_steps=args.steps, batch_size=args.cases,
+                  learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
+                  u_limit=args.u_margin * ej.VALVE_CURRENT_LIMIT,
+                  max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
+                  loss=ej.TuneLoss(peak=args.peak), progress=True)
+    kw = dict(allow_diverged=allowed, scenario=scenario, t_final=args.t_final, progress=True)
+    chosen = ej.select_validated(res, validation, n_best=args.n_best, **kw)
+    if chosen.gains is None:  # no visited point holds: step back from the last one toward the start
+        chosen = ej.back_off(res, validation, fractions=FRACTIONS, **kw)
+    record = {"space": list(res.space.names), "starting_gains": ej.gains_to_dict(start),
+              "tuned_gains": ej.gains_to_dict(chosen.gains), "validation_at_start": at_start,
+              "failed_at_start": fails_at_start, "allow_diverged": allowed,
+              "selection": {"step": chosen.step, "fraction": chosen.fraction, "tried": chosen.tried},
+              "loss_um": [float(x) if np.isfinite(x) else None for x in res.loss],
+              "accepted": res.accepted.tolist(), "n_rejected": res.n_rejected, "tune_s": res.wall_s,
+              "wall_s": time.perf_counter() - t0}
+    return chosen.gains, record
+
+
+def _cdf_figure(per_case: dict, scenario: str, n: int, path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for c in CONTROLLERS:
+        for gain_set, style in (("default", "--"), ("tuned", "-")):
+            if (gain_set, c) not in per_case:
+                continue
+            rms, ok = per_case[(gain_set, c)]
+            v = np.sort(rms[ok]) * 1e6
+            label = f"{LABELS[c]} {gain_set}" + (f" ({int((~ok).sum())} failed)" if (~ok).any() else "")
+            ax.step(v, np.arange(1, v.size + 1) / n, style, where="post", color=ej.CONTROLLER_COLORS[c], label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("held-out rms e after t_final / 2 [um]")
+    ax.set_ylabel("fraction of cases")
+    ax.set_ylim(0, 1)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"{scenario}: {n} held-out cases, default (dashed) and tuned (solid) gains", fontsize=10)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def _paired(per_case: dict, gain_sets) -> dict:
+    out = {}
+    for g in gain_sets:
+        a, ok_a = per_case[(g, "arc")]
+        out[f"arc_vs_{g}"] = {c: ej.paired_comparison(a, b, valid=ok_a & ok_b).as_dict()
+                              for c in CONTROLLERS if c != "arc" for b, ok_b in [per_case[(g, c)]]}
+    out["tuned_vs_default"] = {}
+    for c in CONTROLLERS:
+        (t, ok_t), (d, ok_d) = per_case[("tuned", c)], per_case[("default", c)]
+        out["tuned_vs_default"][c] = ej.paired_comparison(t, d, valid=ok_t & ok_d).as_dict()
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("results/campaign"))
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--t-final", type=float, default=2.0, help="horizon [s]; errors count after t_final / 2")
+    ap.add_argument("--steps", type=int, default=8, help="training steps per controller and scenario")
+    ap.add_argument("--cases", type=int, default=16, help="cases per training step")
+    ap.add_argument("--validation", type=int, default=128, help="validation cases of the selection")
+    ap.add_argument("--heldout", type=int, default=256, help="held-out cases (the same for every controller)")
+    ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
+    ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
+    ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")
+    ap.add_argument("--peak", type=float, default=100.0, help="weight of the peak-current terms")
+    ap.add_argument("--u-margin", type=float, default=0.9, help="the loss's current limit as a fraction of 30 mA")
+    ap.add_argument("--screen-cases", type=int, default=256, help="fresh cases screened per step for peaks (0: off)")
+    ap.add_argument("--screen-horizon", type=float, default=0.1, help="screened horizon [s]")
+    ap.add_argument("--screen-top-k", type=int, default=8)
+    ap.add_argument("--pressure-limit", type=float, default=0.9)
+    ap.add_argument("--filter-pole", type=float, default=20.0, help="the ARC family's starting filter pole [rad/s]")
+    ap.add_argument("--chunk", type=int, default=256, help="cases per compiled call")
+    args = ap.parse_args(argv)
+    start_all = time.perf_counter()
+    setup = ej.default_setup()
+    k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
+    heldout = ej.tuning_cases(k_heldout, args.heldout)
+    validation = ej.tuning_cases(jax.random.fold_in(k_train, 10 ** 6), args.validation)
+    controllers = [c for c in CONTROLLERS if c in args.controllers]
+    report = {"config": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+                         "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
+                         "u_limit": ej.VALVE_CURRENT_LIMIT, "scenarios": {s: SCENARIOS[s]._asdict()
+                                                                          for s in args.scenarios},
+                         "commit": _commit(), "machine": platform.machine(), "devices": jax.device_count(),
+                         "jax": jax.__version__},
+              "tuning": {}, "heldout": {}, "paired": {}, "wall_s": {}}
+    tuned = {}
+    for s in args.scenarios:  # part 1: tune every controller in every loop
+        t0 = time.perf_counter()
+        report["tuning"][s] = {}
+        for c in controllers:
+            print(f"\n{s}: tuning {LABELS[c]}")
+            start = _starting_gains(c, setup, args.filter_pole)
+            gains, record = _tune(c, start, SCENARIOS[s], validation, args, k_train)
+            tuned[(s, c)] = gains
+            report["tuning"][s][c] = record
+            ej.save_gains(args.out / s / f"{c}_gains.json", gains)
+            write_json_atomic(args.out / "campaign.json", report)
+        report["wall_s"][f"tune_{s}"] = time.perf_counter() - t0
+    for s in args.scenarios:  # part 2: held out, default and tuned gains, tuned in either loop
+        t0 = time.perf_counter()
+        scenario, per_case, rows = SCENARIOS[s], {}, {}
+        for c in controllers:
+            law, _ = ej.resolve_controller(c)
+            sets = {"default": law.default_gains(setup), "tuned": tuned[(s, c)],
+                    **{f"tuned_in_{o}": tuned[(o, c)] for o in args.scenarios if o != s}}
+            rows[c] = {}
+            for g, gains in sets.items():
+                summary, rms, ok = _evaluate(heldout, c, gains, scenario, args.t_final, args.chunk)
+                rows[c][g] = summary
+                per_case[(g, c)] = (rms, ok)
+                print(f"  {s:<9} {LABELS[c]:<13} {g:<18} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  "
+                      f"failed {summary['n_failed']}/{summary['n']}  max|u| {_fmt(summary['max_u'], 1e3)} mA")
+        report["heldout"][s] = rows
+        report["wall_s"][f"heldout_{s}"] = time.perf_counter() - t0
+        if set(controllers) == set(CONTROLLERS):  # part 3: paired intervals over the same cases
+            report["paired"][s] = _paired(per_case, ("default", "tuned"))
+        _cdf_figure({k: v for k, v in per_case.items() if k[0] in ("default", "tuned")}, s, heldout.n,
+                    args.out / f"cdf_{s}.png")
+        write_json_atomic(args.out / "campaign.json", report)
+    report["wall_s"]["total"] = time.perf_counter() - start_all
+    write_json_atomic(args.out / "campaign.json", report)
+    print(f"\nwrote {args.out / 'campaign.json'} in {report['wall_s']['total']:.0f} s: {report['wall_s']}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
