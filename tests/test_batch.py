@@ -174,7 +174,7 @@ def test_drift_changes_the_true_plant(drift_cases):
     assert not np.allclose(np.asarray(still.x[:, 2]), np.asarray(moved.x[:, 2]), rtol=1e-9)
 
 
-def test_unstable_cases_are_counted_never_dropped(drift_cases):
+def test_diverged_cases_are_counted_never_dropped(drift_cases):
     # a tiny divergence threshold flags the cases whose transient error exceeds it
     res = ej.run_batch(drift_cases, "arc", t_final=T_FINAL, t_settle=T_SETTLE, chunk_size=2, save_dt=1e-3,
                        divergence_threshold=5e-3)

@@ -125,7 +125,7 @@ def test_full_valve_and_pid(model, gains, bounds):
     np.testing.assert_allclose(pid.e, pid.e1)  # PID tracks x_Ld directly
 
 
-def test_unstable_and_pressure_limit_are_flagged_per_case(model, gains, bounds):
+def test_divergence_and_pressure_limit_are_flagged_per_case(model, gains, bounds):
     # eps/10 is too stiff for RK4 at 2e-5 (design notes): flagged, never NaN
     stiff = ej.replace(gains, eps2=1.0, eps3=1e16, eps4=1e-6)
 
