@@ -37,8 +37,11 @@ from __future__ import annotations
 import argparse
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import ehs_jax as ej
 
@@ -53,6 +56,7 @@ import numpy as np  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+from robustness import paired_comparisons  # noqa: E402  (one definition for both studies)
 
 CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
 LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "arc-practical": "ARC-practical", "pid": "PID"}
@@ -139,19 +143,6 @@ def _cdf_figure(per_case: dict, scenario: str, n: int, path: Path) -> None:
     plt.close(fig)
 
 
-def _paired(per_case: dict, gain_sets) -> dict:
-    out = {}
-    for g in gain_sets:
-        a, ok_a = per_case[(g, "arc")]
-        out[f"arc_vs_{g}"] = {c: ej.paired_comparison(a, b, valid=ok_a & ok_b).as_dict()
-                              for c in CONTROLLERS if c != "arc" for b, ok_b in [per_case[(g, c)]]}
-    out["tuned_vs_default"] = {}
-    for c in CONTROLLERS:
-        (t, ok_t), (d, ok_d) = per_case[("tuned", c)], per_case[("default", c)]
-        out["tuned_vs_default"][c] = ej.paired_comparison(t, d, valid=ok_t & ok_d).as_dict()
-    return out
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/campaign"))
@@ -217,8 +208,8 @@ def main(argv=None) -> dict:
                       f"failed {summary['n_failed']}/{summary['n']}  max|u| {_fmt(summary['max_u'], 1e3)} mA")
         report["heldout"][s] = rows
         report["wall_s"][f"heldout_{s}"] = time.perf_counter() - t0
-        if set(controllers) == set(CONTROLLERS):  # part 3: paired intervals over the same cases
-            report["paired"][s] = _paired(per_case, ("default", "tuned"))
+        # part 3: paired intervals over the same cases
+        report["paired"][s] = paired_comparisons(per_case, controllers, ("default", "tuned"))
         _cdf_figure({k: v for k, v in per_case.items() if k[0] in ("default", "tuned")}, s, heldout.n,
                     args.out / f"cdf_{s}.png")
         write_json_atomic(args.out / "campaign.json", report)

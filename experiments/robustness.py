@@ -155,11 +155,13 @@ def _theorem1a_check(cases, res, controller, gains, setup, scenario, t_final, t_
     return out
 
 
-def _paired(per_case: dict, controllers, gain_sets) -> dict:
-    """Paired comparisons of held-out rms_e over the same cases (ej.paired_comparison; 95 % BCa intervals).
+def paired_comparisons(per_case: dict, controllers, gain_sets) -> dict:
+    """Paired comparisons of rms_e over the same cases (ej.paired_comparison; 95 % BCa intervals).
 
-    ARC against each other controller at each gain set, and each controller's
-    tuned gains against its defaults; over the cases that neither run failed.
+    per_case maps (gain set, controller) to (rms_e, finished) per case.  ARC
+    against each other controller at each gain set, and, with both gain sets,
+    each controller's tuned gains against its defaults; over the cases that
+    neither run failed.  Shared with experiments/campaign.py.
     """
     out = {}
     for g in gain_sets:
@@ -333,7 +335,7 @@ def main(argv=None) -> dict:
                 figures += _save_scenario(args, s_name, results, cases, t_settle, report,
                                           tag="" if gain_set == "default" else "_tuned")
             del results
-        report["scenarios"][s_name]["paired"] = _paired(per_case, args.controllers, gain_sets)
+        report["scenarios"][s_name]["paired"] = paired_comparisons(per_case, args.controllers, gain_sets)
         if main_process:
             write_json_atomic(args.out / "robustness.json", report)
     if not main_process:
