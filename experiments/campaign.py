@@ -7,19 +7,26 @@ the two-chamber cylinder, full-order valve, 2 kHz ZOH, noise, 30 mA clip) and
 each controller (ARC, DRC, AC, ARC-practical, PID):
 
 1. **Tune** with ``ej.tune`` from the controller's starting gains, with the
-   same loss, peak screen, budget (steps x cases), training key stream,
-   validation batch and selection rule (``ej.select_validated``, else
-   ``ej.back_off``) for every controller.  The space is the controller's
-   default one (``ej.gain_space``): the gains a variant never reads stay out
-   of it.  The ARC family starts from the design notes' gains with the
-   initialization filter's pole at --filter-pole; PID from ``ej.PIDGains()``.
+   same loss, peak screen, budget (steps x cases x --t-final), training key
+   stream, validation batch and selection rule (``ej.select_validated``, else
+   ``ej.back_off``; gains hold when no validation case fails, none exceeds
+   30 mA, and none sits at the rail for a positive time) for every
+   controller.  The space is the controller's default one
+   (``ej.gain_space``): the gains a variant never reads stay out of it.  In
+   the matched loop the ARC family starts from the design notes' gains with
+   the initialization filter's pole at --filter-pole, PID from
+   ``ej.PIDGains()``; in the realistic loop every controller starts from its
+   gains tuned in the matched loop (--realistic-start tuned): at the default
+   gains the 2 kHz sampled loop railed at the 30 mA clip, a limit cycle
+   whose gradient is not finite over the horizon (docs/results/campaign.md).
    One rule for every controller: where the starting gains already fail on
    validation cases, a training batch may keep up to a quarter of its cases
    failed and validation tolerates as many failures as the start
    (``allow_diverged="start"``); otherwise none.
 2. **Held out**: the same held-out cases (a key disjoint from training) for
    every controller, at its default gains and at the gains tuned in either
-   loop, simulated in both loops (the transfer of tuned gains).
+   loop, simulated in both loops (the transfer of tuned gains), over
+   --heldout-t-final (validation too).
 3. **Statistics**: ARC against every other controller, and tuned against
    default gains, as paired bootstrap intervals of the held-out mean rms
    error over the same cases (``ej.paired_comparison``).
@@ -83,6 +90,14 @@ def _starting_gains(controller: str, setup: ej.Setup, filter_pole: float):
     return ej.replace(gains, filter_pole=filter_pole) if isinstance(gains, ej.ARCGains) else gains
 
 
+def _load_matched(out: Path, controller: str):
+    path = out / "matched" / f"{controller}_gains.json"
+    if not path.exists():
+        raise SystemExit(f"--realistic-start tuned needs the matched loop's gains: tune it in this run "
+                         f"(--scenarios matched realistic) or keep {path}")
+    return ej.load_gains(path)
+
+
 def _evaluate(cases, controller, gains, scenario, t_final, chunk) -> tuple[dict, np.ndarray, np.ndarray]:
     """(held-out summary, rms_e per case, finished per case)."""
     res = ej.run_batch(cases, controller, gains=gains, scenario=scenario, t_final=t_final, chunk_size=chunk,
@@ -96,7 +111,7 @@ def _tune(controller, start, scenario, validation, args, key):
     """(gains, record) of one controller tuned in one scenario."""
     t0 = time.perf_counter()
     # the one tolerance rule: a start that already fails on validation cases may keep failing
-    at_start, _, finished = _evaluate(validation, controller, start, scenario, args.t_final, args.chunk)
+    at_start, _, finished = _evaluate(validation, controller, start, scenario, args.heldout_t_final, args.chunk)
     fails_at_start = int((~finished).sum())
     allowed = "start" if fails_at_start else "none"
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
@@ -107,7 +122,7 @@ def _tune(controller, start, scenario, validation, args, key):
                   u_limit=args.u_margin * ej.VALVE_CURRENT_LIMIT,
                   max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
                   loss=ej.TuneLoss(peak=args.peak), progress=True)
-    kw = dict(allow_diverged=allowed, scenario=scenario, t_final=args.t_final, progress=True)
+    kw = dict(allow_diverged=allowed, scenario=scenario, t_final=args.heldout_t_final, progress=True)
     chosen = ej.select_validated(res, validation, n_best=args.n_best, **kw)
     if chosen.gains is None:  # no visited point holds: step back from the last one toward the start
         chosen = ej.back_off(res, validation, fractions=FRACTIONS, **kw)
@@ -149,17 +164,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--t-final", type=float, default=2.0, help="horizon [s]; errors count after t_final / 2")
-    ap.add_argument("--steps", type=int, default=8, help="training steps per controller and scenario")
-    ap.add_argument("--cases", type=int, default=16, help="cases per training step")
-    ap.add_argument("--validation", type=int, default=128, help="validation cases of the selection")
-    ap.add_argument("--heldout", type=int, default=256, help="held-out cases (the same for every controller)")
+    ap.add_argument("--t-final", type=float, default=1.0, help="training horizon [s]; errors count after t_final / 2")
+    ap.add_argument("--heldout-t-final", type=float, default=2.0, help="validation and held-out horizon [s]")
+    ap.add_argument("--steps", type=int, default=6, help="training steps per controller and scenario")
+    ap.add_argument("--cases", type=int, default=8, help="cases per training step")
+    ap.add_argument("--validation", type=int, default=64, help="validation cases of the selection")
+    ap.add_argument("--heldout", type=int, default=128, help="held-out cases (the same for every controller)")
+    ap.add_argument("--realistic-start", choices=("tuned", "default"), default="tuned",
+                    help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
     ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the peak-current terms")
     ap.add_argument("--u-margin", type=float, default=0.9, help="the loss's current limit as a fraction of 30 mA")
-    ap.add_argument("--screen-cases", type=int, default=256, help="fresh cases screened per step for peaks (0: off)")
+    ap.add_argument("--screen-cases", type=int, default=128, help="fresh cases screened per step for peaks (0: off)")
     ap.add_argument("--screen-horizon", type=float, default=0.1, help="screened horizon [s]")
     ap.add_argument("--screen-top-k", type=int, default=8)
     ap.add_argument("--pressure-limit", type=float, default=0.9)
@@ -186,6 +204,8 @@ def main(argv=None) -> dict:
         for c in controllers:
             print(f"\n{s}: tuning {LABELS[c]}")
             start = _starting_gains(c, setup, args.filter_pole)
+            if s == "realistic" and args.realistic_start == "tuned":
+                start = tuned[("matched", c)] if ("matched", c) in tuned else _load_matched(args.out, c)
             gains, record = _tune(c, start, SCENARIOS[s], validation, args, k_train)
             tuned[(s, c)] = gains
             report["tuning"][s][c] = record
@@ -201,7 +221,7 @@ def main(argv=None) -> dict:
                     **{f"tuned_in_{o}": tuned[(o, c)] for o in args.scenarios if o != s}}
             rows[c] = {}
             for g, gains in sets.items():
-                summary, rms, ok = _evaluate(heldout, c, gains, scenario, args.t_final, args.chunk)
+                summary, rms, ok = _evaluate(heldout, c, gains, scenario, args.heldout_t_final, args.chunk)
                 rows[c][g] = summary
                 per_case[(g, c)] = (rms, ok)
                 print(f"  {s:<9} {LABELS[c]:<13} {g:<18} mean rms_e {_fmt(summary['mean_rms_e'], 1e6)} um  "

@@ -299,6 +299,24 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert ej.select_validated(res, val, n_best=1, u_limit=1e-9, **kw).gains is None
 
 
+def test_under_a_clip_the_validation_counts_the_time_at_the_rail():
+    # clipped at the counted current, max |u| = u_limit exactly and "max |u| <= u_limit" cannot fail:
+    # the time at the rail is what refuses a railing loop
+    res = ej.tune(jax.random.key(7), "arc", n_steps=1, **TUNE)
+    val = ej.tuning_cases(jax.random.key(8), 2)
+    clipped = SMOOTH._replace(u_max=1e-3)
+    kw = dict(scenario=clipped, t_final=SHORT["t_final"], t_settle=SHORT["t_settle"], solver="rk4", dt=2e-5)
+    railing = ej.back_off(res, val, fractions=(1.0,), **kw)
+    (trial,) = railing.tried
+    assert trial["max_u"] == pytest.approx(1e-3, rel=1e-12) and 0 < trial["max_sat_frac"] < 1
+    assert railing.fraction is None
+    tolerant = ej.back_off(res, val, fractions=(1.0,), max_saturation=1.0, **kw)
+    assert tolerant.fraction == 1.0
+    assert ej.select_validated(res, val, n_best=1, **kw).gains is None
+    with pytest.raises(ValueError, match="max_saturation"):
+        ej.back_off(res, val, max_saturation=1.5, **kw)
+
+
 @jax.jit
 def _law_at_a_generic_state(gains, variant):
     model = ej.PlantParams()

@@ -19,12 +19,14 @@ __all__ = ["heldout_summary", "Validation", "back_off", "select_validated"]
 
 
 def heldout_summary(metrics: CaseMetrics) -> dict:
-    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A] and max_pressure (max |P_L| / stall pressure, CaseMetrics) over the cases
+    """mean_rms_e, p95_rms_e, max_rms_e [m], max_u [A], max_sat_frac (the largest fraction of a run at or
+    beyond the counted current) and max_pressure (max |P_L| / stall pressure, CaseMetrics) over the cases
     that reached t_final (None if none); n_diverged (DIVERGED), n_max_steps (stopped by the integrator's
     step budget), n_failed (every case that did not reach t_final), n."""
     s = summarize(metrics)
     return {"mean_rms_e": s["rms_e"]["mean"], "p95_rms_e": s["rms_e"]["p95"], "max_rms_e": s["rms_e"]["max"],
-            "max_u": s["max_u"]["max"], "max_pressure": s["max_pressure"]["max"], "n_diverged": s["diverged"],
+            "max_u": s["max_u"]["max"], "max_sat_frac": s["sat_frac"]["max"], "max_pressure": s["max_pressure"]["max"],
+            "n_diverged": s["diverged"],
             "n_max_steps": s["max_steps"], "n_failed": int(np.sum(np.asarray(metrics.failed))), "n": s["n"]}
 
 
@@ -56,11 +58,14 @@ class _Run(NamedTuple):
     progress: bool
 
 
-def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_diverged: str, run: _Run):
+def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_diverged: str,
+               max_saturation: float, run: _Run):
     """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
     u_limit = counted_current(u_limit, scenario=run.scenario, setup=default_setup() if run.setup is None else run.setup)
     if allow_diverged not in ("none", "start"):
         raise ValueError(f"allow_diverged must be 'none' or 'start', got {allow_diverged!r}")
+    if not 0 <= max_saturation <= 1:
+        raise ValueError(f"max_saturation must be a fraction of the run in [0, 1], got {max_saturation!r}")
     controller = result.controller
     tried = []
 
@@ -72,14 +77,16 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_
     allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if allow_diverged == "start" else 0
 
     def holds(summary):
-        return summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
+        # under a clip at u_limit, max |u| <= u_limit always holds: the time at the rail is what is left to check
+        return (summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
+                and summary["max_sat_frac"] <= max_saturation)
 
     return evaluate, holds, tried
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
-             u_limit: float | None = None, allow_diverged: str = "none", setup: Setup | None = None,
-             scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
+             u_limit: float | None = None, allow_diverged: str = "none", max_saturation: float = 0.0,
+             setup: Setup | None = None, scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
              solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
              max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
     """Step back from the tuned point toward the start until a validation batch holds.
@@ -88,8 +95,10 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     make too stiff for dt.  For each fraction s (largest first) this runs
     ``cases`` (a validation batch disjoint from any held-out one) with the
     gains at p0 + s (p - p0) in the tuning space and returns the first with no
-    DIVERGED case and max |u| <= u_limit (default
-    :func:`~ehs_jax.counted_current`).  ``fraction`` is None (and ``gains``
+    DIVERGED case, max |u| <= u_limit (default
+    :func:`~ehs_jax.counted_current`) and no case at or beyond u_limit for
+    more than ``max_saturation`` of its run (0: never, for a positive time;
+    under a clip at u_limit this is what tells a railing loop).  ``fraction`` is None (and ``gains``
     the starting gains) if none qualifies.  ``allow_diverged="start"`` tolerates as
     many DIVERGED validation cases as the starting gains have (a baseline
     that already fails on some plants), evaluated first and listed in
@@ -97,7 +106,7 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     and progress: how the batch runs, as in :func:`~ehs_jax.run_batch`.
     """
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, run)
+    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, max_saturation, run)
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
     for s in fractions:
@@ -108,10 +117,10 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
 
 
 def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_limit: float | None = None,
-                     allow_diverged: str = "none", setup: Setup | None = None, scenario: Scenario = MATCHED,
-                     t_final: float | None = None, t_settle: float | None = None, solver=DEFAULT_SOLVER,
-                     rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-                     max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
+                     allow_diverged: str = "none", max_saturation: float = 0.0, setup: Setup | None = None,
+                     scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
+                     solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
+                     dt: float | None = None, max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
     """Among the run's best trial points, the one a validation batch rates best.
 
     Fresh batches make the training loss noisy, and the peak-current terms
@@ -126,7 +135,7 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
     if not isinstance(n_best, int) or n_best < 1:
         raise ValueError(f"n_best must be a positive int, got {n_best!r}")
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, run)
+    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, max_saturation, run)
     accepted = np.flatnonzero(result.accepted)
     order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
     steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
