@@ -34,8 +34,9 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
    default (dashed) and tuned gains (solid), one colour per controller.
 
 Writes OUT/<scenario>/<controller>_gains.json (``ej.load_gains``),
-OUT/campaign.json (every number, with the wall time of each part) and
-OUT/cdf_<scenario>.png.  The robustness study at default and tuned gains is
+OUT/campaign.json (every number, with the wall time of each part),
+OUT/heldout_cases.json (each held-out case's rms error and whether it
+finished, per scenario, controller and gain set) and OUT/cdf_<scenario>.png.  The robustness study at default and tuned gains is
 ``experiments/robustness.py --gains both --tuned-dir OUT``.
 """
 
@@ -197,7 +198,7 @@ def main(argv=None) -> dict:
                          "commit": _commit(), "machine": platform.machine(), "devices": jax.device_count(),
                          "jax": jax.__version__},
               "tuning": {}, "heldout": {}, "paired": {}, "wall_s": {}}
-    tuned = {}
+    tuned, cases_out = {}, {}
     for s in args.scenarios:  # part 1: tune every controller in every loop
         t0 = time.perf_counter()
         report["tuning"][s] = {}
@@ -230,6 +231,15 @@ def main(argv=None) -> dict:
         report["wall_s"][f"heldout_{s}"] = time.perf_counter() - t0
         # part 3: paired intervals over the same cases
         report["paired"][s] = paired_comparisons(per_case, controllers, ("default", "tuned"))
+        for o in args.scenarios:  # gains tuned in this loop against those tuned in the other, here
+            if o != s:
+                report["paired"][s][f"tuned_vs_tuned_in_{o}"] = {
+                    c: ej.paired_comparison(t, x, valid=ok_t & ok_x).as_dict()
+                    for c in controllers for (t, ok_t), (x, ok_x) in [(per_case[("tuned", c)],
+                                                                       per_case[(f"tuned_in_{o}", c)])]}
+        cases_out[s] = {c: {g: {"rms_e": per_case[(g, c)][0].tolist(), "finished": per_case[(g, c)][1].tolist()}
+                            for g in rows[c]} for c in controllers}
+        write_json_atomic(args.out / "heldout_cases.json", cases_out)
         _cdf_figure({k: v for k, v in per_case.items() if k[0] in ("default", "tuned")}, s, heldout.n,
                     args.out / f"cdf_{s}.png")
         write_json_atomic(args.out / "campaign.json", report)
