@@ -39,7 +39,7 @@ from .plant import FRICTION_MODELS, friction, load_flow, load_flow_gain, plant_r
 from .references import FunctionReference, PointToPoint, Sinusoid, from_function, point_to_point, sinusoid
 from .simulation import (PLANTS, STATE_SCALES, CaseMetrics, ClosedLoopODE, LoopState, Solution, Status,
                          closed_loop_ode, rms, simulate)
-from .studies import (COMPARED_CONTROLLERS, CONTROLLER_COLORS, DISTURBANCE_KINDS, MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult,
+from .studies import (COMPARED_CONTROLLERS, CONTROLLER_COLORS, CONTROLLER_LABELS, DISTURBANCE_KINDS, MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult,
                       Cases, CylinderSpreads, PairedComparison, Pilot, Scenario, SearchBox, Setup, Spreads, WorstCase,
                       broadcast_cylinder, case_count, cases_from_unit, compare_controllers, comparison_metrics,
                       counted_current, default_setup, paired_comparison, plot_envelopes, plot_metric_cdf, plot_theta_envelopes,
@@ -76,7 +76,7 @@ __all__ = [
     "prepare_batch", "BatchResult", "summarize", "UNROLL_CASE_STEPS", "Pilot", "SearchBox", "WorstCase",
     "worst_case_search", "cases_from_unit", "COMPARED_CONTROLLERS", "comparison_metrics", "compare_controllers",
     "paired_comparison", "PairedComparison",
-    "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound", "CONTROLLER_COLORS",
+    "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound", "CONTROLLER_COLORS", "CONTROLLER_LABELS",
     # tuning
     "tune", "TuneResult", "TuneLoss", "PeakScreen", "GainSpace", "gain_space", "TUNING", "tuning_cases",
     "LossProgram", "loss_program", "GRADIENT_MODES", "REVERSE_FROM_CASES", "Validation", "back_off",

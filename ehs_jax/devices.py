@@ -19,6 +19,12 @@ __all__ = ["use_host_devices", "use_compilation_cache", "devices_dividing", "cas
            "replicate", "fetch"]
 
 
+COLLECTIVE_WAIT_S = 86400
+"""How long [s] a CPU device may wait for the others at a collective, as :func:`use_host_devices` sets it."""
+_COLLECTIVE_FLAGS = (("xla_cpu_collective_call_terminate_timeout_seconds", COLLECTIVE_WAIT_S),
+                     ("xla_cpu_collective_call_warn_stuck_timeout_seconds", 600))
+
+
 def use_host_devices(n: int | None = None) -> int:
     """Ask XLA for n CPU devices (default: one per core), before JAX starts its backend.
 
@@ -27,17 +33,29 @@ def use_host_devices(n: int | None = None) -> int:
     ``--xla_force_host_platform_device_count`` is set, which must happen
     before the first JAX computation.  Call this at the top of a script.
     Returns the number requested.  An existing setting in ``XLA_FLAGS`` wins.
+
+    It also lifts XLA's limit on how long one CPU device waits for the others
+    at a collective (by default the process is killed after about a minute):
+    each device steps its own share of a batch, and a share with a stiff case
+    legitimately finishes minutes after the others.  Every case has a step
+    budget, so every share ends; the limit set is a day
+    (:data:`COLLECTIVE_WAIT_S`).
     Raises ValueError if JAX's backend is already running with a different count.
     """
     n = (os.cpu_count() or 1) if n is None else int(n)
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     flags = os.environ.get("XLA_FLAGS", "")
+    for flag, value in _COLLECTIVE_FLAGS:
+        if flag not in flags:
+            flags = f"{flags} --{flag}={value}".strip()
     found = re.search(r"--xla_force_host_platform_device_count=(\d+)", flags)
-    if found:
-        return int(found.group(1))
     import jax._src.xla_bridge as xb
 
+    if not xb.backends_are_initialized():
+        os.environ["XLA_FLAGS"] = flags
+    if found:
+        return int(found.group(1))
     if xb.backends_are_initialized():
         import jax
 

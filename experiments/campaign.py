@@ -36,13 +36,16 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
 Writes OUT/<scenario>/<controller>_gains.json (``ej.load_gains``),
 OUT/campaign.json (every number, with the wall time of each part),
 OUT/heldout_cases.json (each held-out case's rms error and whether it
-finished, per scenario, controller and gain set) and OUT/cdf_<scenario>.png.  The robustness study at default and tuned gains is
+finished, per scenario, controller and gain set), OUT/cdf_<scenario>.png and
+OUT/tables.md (the tables of docs/results/campaign.md; ``--report-only``
+rebuilds it and the figures from the two JSON files).  The robustness study at default and tuned gains is
 ``experiments/robustness.py --gains both --tuned-dir OUT``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import subprocess
 import sys
@@ -63,11 +66,11 @@ import numpy as np  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import atomic_path, save_figure_atomic, write_json_atomic  # noqa: E402
 from robustness import paired_comparisons  # noqa: E402  (one definition for both studies)
 
 CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
-LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "arc-practical": "ARC-practical", "pid": "PID"}
+LABELS = ej.CONTROLLER_LABELS
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
 """Fractions of the tuned step (in the tuning space) the back-off tries, largest first."""
@@ -159,6 +162,88 @@ def _cdf_figure(per_case: dict, scenario: str, n: int, path: Path) -> None:
     plt.close(fig)
 
 
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.2g}"
+
+
+def _ci(pc: dict, key: str, scale: float, digits: str) -> str:
+    lo, hi = pc[f"{key}_ci"]
+    return f"{pc[key] * scale:{digits}} [{lo * scale:{digits}}, {hi * scale:{digits}}]"
+
+
+def _selected(record: dict):
+    """The validation summary of the gains the selection kept (the start's if it kept none)."""
+    sel = record["selection"]
+    for t in sel["tried"]:
+        if (sel["step"] is not None and t.get("step") == sel["step"]) or \
+                (sel["fraction"] is not None and t.get("fraction") == sel["fraction"]):
+            return t
+    return record["validation_at_start"]
+
+
+def tables(report: dict) -> str:
+    """The campaign's tables in Markdown, from campaign.json (docs/results/campaign.md includes them)."""
+    cfg, out = report["config"], []
+    for s, rows in report["tuning"].items():
+        out += [f"### {s}: tuning", "",
+                f"{cfg['steps']} steps x {cfg['cases']} cases x {cfg['t_final']:g} s; validation on "
+                f"{cfg['validation']} cases over {cfg['heldout_t_final']:g} s (mean rms e after "
+                f"{cfg['heldout_t_final'] / 2:g} s).", "",
+                "| controller | gains tuned | validation at start [µm] | kept | validation kept [µm] "
+                "| rejected steps | wall [s] |", "|---|---:|---:|---|---:|---:|---:|"]
+        for c, r in rows.items():
+            sel = r["selection"]
+            kept = (f"step {sel['step']}" if sel["step"] is not None else
+                    f"back-off {sel['fraction']:g}" if sel["fraction"] is not None else "start")
+            out.append(f"| {LABELS[c]} | {len(r['space'])} | {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
+                       f"| {kept} | {_fmt(_selected(r)['mean_rms_e'], 1e6)} | {r['n_rejected']} | {r['wall_s']:.0f} |")
+        out.append("")
+    for s, rows in report["heldout"].items():
+        n = next(iter(next(iter(rows.values())).values()))["n"]
+        out += [f"### {s}: held out", "",
+                f"{n} held-out cases, the same for every row, over {cfg['heldout_t_final']:g} s; "
+                "statistics over the cases that finished.", "",
+                "| controller | gains | mean rms e [µm] | p95 [µm] | max [µm] | max \\|u\\| [mA] "
+                "| max time at 30 mA [%] | failed |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for c, sets in rows.items():
+            for g, h in sets.items():
+                out.append(f"| {LABELS[c]} | {g.replace('_', ' ')} | {_fmt(h['mean_rms_e'], 1e6)} "
+                           f"| {_fmt(h['p95_rms_e'], 1e6)} | {_fmt(h['max_rms_e'], 1e6)} | {_fmt(h['max_u'], 1e3)} "
+                           f"| {_pct(h.get('max_sat_frac'))} | {h['n_failed']}/{h['n']} |")
+        out.append("")
+    names = {"arc_vs_default": "ARC vs {c}, both at default gains", "arc_vs_tuned": "ARC vs {c}, both tuned",
+             "tuned_vs_default": "{c} tuned vs {c} default"}
+    for s, groups in report["paired"].items():
+        out += [f"### {s}: paired comparisons", "",
+                "Mean held-out rms e over the cases both runs finished; 95 % paired BCa bootstrap intervals "
+                "(ratio < 1: the first is better).", "",
+                "| comparison | pairs | first [µm] | second [µm] | ratio [95 % CI] | difference [µm, 95 % CI] |",
+                "|---|---:|---:|---:|---:|---:|"]
+        for group, per in groups.items():
+            for c, pc in per.items():
+                label = (names[group] if group in names else
+                         "{c} tuned here vs tuned in " + group.rsplit("_in_", 1)[1]).format(c=LABELS[c])
+                out.append(f"| {label} | {pc['n']} | {pc['mean_a'] * 1e6:.4g} | {pc['mean_b'] * 1e6:.4g} "
+                           f"| {_ci(pc, 'ratio', 1.0, '.3g')} | {_ci(pc, 'difference', 1e6, '.3g')} |")
+        out.append("")
+    wall = report["wall_s"]
+    out += ["### Wall time", "", "| part | wall [s] |", "|---|---:|"]
+    out += [f"| {k.replace('_', ' ')} | {v:.0f} |" for k, v in wall.items()]
+    out.append("")
+    return "\n".join(out)
+
+
+def _write_report(report: dict, cases_out: dict, out: Path) -> None:
+    """tables.md and the CDF figures, from the report and the per-case errors."""
+    for s, per in cases_out.items():
+        per_case = {(g, c): (np.asarray(v["rms_e"], float), np.asarray(v["finished"], bool))
+                    for c, sets in per.items() for g, v in sets.items() if g in ("default", "tuned")}
+        n = next(iter(per_case.values()))[0].size
+        _cdf_figure(per_case, s, n, out / f"cdf_{s}.png")
+    with atomic_path(out / "tables.md") as tmp:
+        Path(tmp).write_text(tables(report))
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/campaign"))
@@ -184,7 +269,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--pressure-limit", type=float, default=0.9)
     ap.add_argument("--filter-pole", type=float, default=20.0, help="the ARC family's starting filter pole [rad/s]")
     ap.add_argument("--chunk", type=int, default=256, help="cases per compiled call")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rebuild OUT/tables.md and the figures from OUT/campaign.json and OUT/heldout_cases.json")
     args = ap.parse_args(argv)
+    if args.report_only:
+        report = json.loads((args.out / "campaign.json").read_text())
+        _write_report(report, json.loads((args.out / "heldout_cases.json").read_text()), args.out)
+        print(f"wrote {args.out / 'tables.md'}")
+        return report
     start_all = time.perf_counter()
     setup = ej.default_setup()
     k_train, k_heldout = jax.random.split(jax.random.key(args.seed))  # disjoint streams
@@ -240,11 +332,10 @@ def main(argv=None) -> dict:
         cases_out[s] = {c: {g: {"rms_e": per_case[(g, c)][0].tolist(), "finished": per_case[(g, c)][1].tolist()}
                             for g in rows[c]} for c in controllers}
         write_json_atomic(args.out / "heldout_cases.json", cases_out)
-        _cdf_figure({k: v for k, v in per_case.items() if k[0] in ("default", "tuned")}, s, heldout.n,
-                    args.out / f"cdf_{s}.png")
         write_json_atomic(args.out / "campaign.json", report)
     report["wall_s"]["total"] = time.perf_counter() - start_all
     write_json_atomic(args.out / "campaign.json", report)
+    _write_report(report, cases_out, args.out)
     print(f"\nwrote {args.out / 'campaign.json'} in {report['wall_s']['total']:.0f} s: {report['wall_s']}")
     return report
 

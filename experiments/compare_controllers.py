@@ -36,10 +36,7 @@ try:
 except ImportError:  # progress bar is optional
     tqdm = None
 
-LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "arc-practical": "ARC-practical",
-          "pid": "PID"}
-COLORS = {"arc": "C0", "drc": "C1", "ac": "C2", "nominal": "C3", "arc-practical": "C4", "pid": "C5"}
-"""One colour per controller, in every figure of the experiments."""
+LABELS, COLORS = ej.CONTROLLER_LABELS, ej.CONTROLLER_COLORS
 
 
 def tuned_gains(tuned_dir: Path, controllers) -> dict:

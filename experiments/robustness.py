@@ -51,7 +51,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
 
 CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
-LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "pid": "PID"}
+LABELS = ej.CONTROLLER_LABELS
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "max_pressure", "force_limit_frac")
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import ehs_jax as ej
+import ehs_jax.devices
 
 T_FINAL, T_SETTLE, SAVE = 0.02, 0.01, 10
 SETUP = ej.default_setup()
@@ -235,6 +236,7 @@ _SHARDED = textwrap.dedent("""
     (v2, g2, _), (v1, g1, _) = (p(p.flat0, tc) for p in grads)
     out["forward"] = {"mesh": int(grads[0].mesh.size), "value": abs(float(v2) - float(v1)) / abs(float(v1)),
                       "grad": float(np.max(np.abs(np.asarray(g2) - np.asarray(g1))) / np.max(np.abs(np.asarray(g1))))}
+    out["flags"] = os.environ["XLA_FLAGS"]
     print(json.dumps(out))
 """)
 
@@ -248,6 +250,10 @@ def test_sharded_run_equals_unsharded_on_two_cpu_devices():
     # a case run on the wrong device's inputs, or results put back in another order, is off by O(1)
     assert result["adaptive"]["status_equal"] and result["adaptive"]["diff"] <= 1e-7, result
     assert result["forward"]["mesh"] == 2 and result["forward"]["value"] <= 1e-7 and result["forward"]["grad"] <= 1e-6, result
+    # a device whose share takes a minute longer must not kill the process at the next collective
+    # (XLA's default; docs/history.md, "A device that waits a minute")
+    wait = f"--xla_cpu_collective_call_terminate_timeout_seconds={ehs_jax.devices.COLLECTIVE_WAIT_S}"
+    assert wait in result["flags"].split(), result["flags"]
 
 
 _CACHED_RUN = """

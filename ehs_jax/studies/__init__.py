@@ -16,13 +16,13 @@ from ._batch import (MATCHED, REALISTIC, UNROLL_CASE_STEPS, BatchResult, Scenari
 from ._cases import (DISTURBANCE_KINDS, Cases, CylinderSpreads, Spreads, broadcast_cylinder, case_count,
                      sample_cases)
 from ._grouping import Pilot
-from ._plots import CONTROLLER_COLORS, plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
+from ._plots import CONTROLLER_COLORS, CONTROLLER_LABELS, plot_envelopes, plot_metric_cdf, plot_theta_envelopes, plot_V4_bound
 from ._compare import COMPARED_CONTROLLERS, compare_controllers, comparison_metrics
 from ._setup import Setup, default_setup
 from ._statistics import PairedComparison, paired_comparison
 from ._worst_case import SearchBox, WorstCase, cases_from_unit, worst_case_search
 
-__all__ = ["CONTROLLER_COLORS", "PairedComparison", "paired_comparison", "counted_current", "Scenario", "MATCHED", "REALISTIC", "UNROLL_CASE_STEPS", "BatchResult", "prepare_batch", "run_batch",
+__all__ = ["CONTROLLER_COLORS", "CONTROLLER_LABELS", "PairedComparison", "paired_comparison", "counted_current", "Scenario", "MATCHED", "REALISTIC", "UNROLL_CASE_STEPS", "BatchResult", "prepare_batch", "run_batch",
            "summarize", "Cases", "Spreads", "CylinderSpreads", "sample_cases", "DISTURBANCE_KINDS", "case_count",
            "broadcast_cylinder", "Pilot", "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes",
            "plot_V4_bound", "Setup", "default_setup", "comparison_metrics", "compare_controllers",

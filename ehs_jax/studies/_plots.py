@@ -21,6 +21,9 @@ __all__ = ["CONTROLLER_COLORS", "plot_metric_cdf", "plot_envelopes", "plot_theta
 
 CONTROLLER_COLORS = {"arc": "C0", "drc": "C1", "ac": "C2", "nominal": "C3", "arc-practical": "C4", "pid": "C5"}
 """One matplotlib colour per named controller, in every figure of the library and the experiments."""
+CONTROLLER_LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "arc-practical": "ARC-practical",
+                     "pid": "PID"}
+"""The name each named controller goes by in tables and legends."""
 
 _PARAM_LABELS = (r"$\hat\theta_1 / \theta_1$ (1/m)", r"$\hat\theta_2 - \theta_2$ (d$_n$) [m/s$^2$]",
                  r"$\hat\theta_3 / \theta_3$ (4$\beta_e$/V$_t$)")
