@@ -40,6 +40,10 @@ markdown_extensions:
       permalink: true
   - pymdownx.highlight
   - pymdownx.superfences
+  # results pages include the tables their experiment writes (results/<study>/tables.md); a missing file fails the build
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
 nav:
   - Home: index.md
   - Usage: usage.md
@@ -52,6 +56,7 @@ nav:
       - Controller comparison: results/compare.md
       - Robustness study: results/robustness.md
       - Gain tuning: results/tuning.md
+      - Every controller tuned: results/campaign.md
   - Performance: performance.md
   - Checks of the law: trust.md
   - Development log: history.md

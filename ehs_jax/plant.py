@@ -73,8 +73,11 @@ def load_flow_gain(P_L: ArrayLike, x_v: ArrayLike, p: PlantParams, min_drop: Arr
     simulator flags it; a small positive floor for the controller, which
     divides by g3).
     """
-    drop = p.Ps - jnp.sign(x_v) * P_L
-    return p.kq * jnp.sqrt(jnp.maximum(drop, min_drop))
+    drop = jnp.maximum(p.Ps - jnp.sign(x_v) * P_L, min_drop)
+    # a drop clipped at 0 gives a gain flat in P_L: sqrt's infinite slope at 0 times the clip's zero
+    # tangent would be NaN, and would poison the gradient of any run that reaches the force limit
+    open_ = drop > 0
+    return p.kq * jnp.where(open_, jnp.sqrt(jnp.where(open_, drop, 1.0)), 0.0)
 
 
 def load_flow(P_L: ArrayLike, x_v: ArrayLike, p: PlantParams, min_drop: ArrayLike = 0.0) -> Array:

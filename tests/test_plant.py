@@ -107,6 +107,16 @@ def test_pressure_beyond_supply_gives_zero_flow_not_nan():
     p = ej.PlantParams()
     assert float(ej.load_flow(8e6, 1e-4, p)) == 0.0
     assert np.all(np.isfinite(np.asarray(ej.plant_rhs(jnp.array([0.0, 0.0, 8e6, 1e-4]), 0.0, p))))
+    # and its derivative is zero there, not NaN: a run that reaches the force limit keeps a gradient
+    for P_L in (8e6, float(p.Ps)):
+        x = jnp.array([0.0, 0.1, P_L, 1e-4])
+        _, tangent = jax.jvp(lambda x: ej.plant_rhs(x, 0.0, p), (x,), (jnp.ones(4),))
+        assert np.all(np.isfinite(np.asarray(tangent))), P_L
+        assert float(jax.grad(ej.load_flow)(P_L, 1e-4, p)) == 0.0
+    # below supply the slope is the closed form d/dP_L kq sqrt(Ps - P_L) x_v
+    P_L, x_v = 3e6, 1e-4
+    slope = -float(p.kq) * x_v / (2.0 * np.sqrt(float(p.Ps) - P_L))
+    assert float(jax.grad(ej.load_flow)(P_L, x_v, p)) == pytest.approx(slope, rel=1e-12)
 
 
 def test_full_valve_matches_the_papers_transfer_function():

@@ -174,12 +174,18 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     status = jnp.array([0, int(ej.Status.DIVERGED)], jnp.int32)
 
     def error(rms):
-        m = ej.CaseMetrics(*(jnp.zeros(2) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(rms_e=rms)
+        n = status.shape[0]
+        m = ej.CaseMetrics(*(jnp.zeros(n) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(rms_e=rms)
         return loss.terms(m, gains, gains, 0.03)["error"]
 
     rms = jnp.array([2e-6, 5.0])
     assert float(error(rms)) == pytest.approx((2e-6 + 1e-3) / 2 / 1e-6)
     np.testing.assert_array_equal(jax.grad(error)(rms), [0.5 / 1e-6, 0.0])
+    # a force-limited case keeps its value and loses its gradient (a diverged one that is also limited: diverged)
+    status = jnp.array([0, int(ej.Status.FORCE_LIMITED), int(ej.Status.FORCE_LIMITED | ej.Status.DIVERGED)], jnp.int32)
+    rms = jnp.array([2e-6, 4e-5, 5.0])
+    assert float(error(rms)) == pytest.approx((2e-6 + 4e-5 + 1e-3) / 3 / 1e-6)
+    np.testing.assert_array_equal(jax.grad(error)(rms), [1 / 3 / 1e-6, 0.0, 0.0])
 
 
 def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):

@@ -11,7 +11,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ..controllers._laws import resolve_controller
-from ..simulation import CaseMetrics
+from ..simulation import CaseMetrics, Status
 
 __all__ = ["TuneLoss", "PeakScreen"]
 
@@ -47,6 +47,11 @@ class TuneLoss(NamedTuple):
     STEP_FAILED) enters R with rms_e = ``diverged_rms`` [m], a constant (no
     gradient: its truncated run says nothing about the gains); whether a step
     with such cases is accepted at all is :func:`tune`'s ``max_diverged``.
+    A force-limited case (:attr:`~ehs_jax.Status.FORCE_LIMITED`) enters R
+    with its rms_e but without its gradient: at the stall force the valve's
+    flow gain vanishes, and the derivative measures that corner, not the
+    gains (it is orders of magnitude larger than the other cases' and would
+    set the step alone); the pressure term keeps the force headroom.
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -91,7 +96,9 @@ class TuneLoss(NamedTuple):
     def terms(self, m: CaseMetrics, gains, gains0, u_limit: float) -> dict:
         """{name: scalar} of the loss's parts; "total" is their sum."""
         diverged = m.failed
-        rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), m.rms_e)
+        limited = (m.status & int(Status.FORCE_LIMITED)) != 0
+        rms_e = jnp.where(limited, jax.lax.stop_gradient(m.rms_e), m.rms_e)
+        rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), rms_e)
         out = {"error": self.reduce(rms_e) / self.e_scale}
         if self.effort:
             out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
