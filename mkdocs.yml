@@ -1,6 +1,9 @@
 site_name: ehs_jax
 site_description: A differentiable, batched JAX simulator of an electro-hydraulic servo system under adaptive robust control
 docs_dir: docs
+# results/ (docs/results_files) holds the experiments' Markdown tables: pages include them, they are not pages
+exclude_docs: |
+  results_files/**/*.md
 # strict mode (--strict, as CI builds) turns these into errors: broken links and anchors fail the build
 validation:
   omitted_files: warn
