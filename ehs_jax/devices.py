@@ -52,11 +52,12 @@ def use_host_devices(n: int | None = None) -> int:
     found = re.search(r"--xla_force_host_platform_device_count=(\d+)", flags)
     import jax._src.xla_bridge as xb
 
-    if not xb.backends_are_initialized():
+    started = xb.backends_are_initialized()
+    if not started:
         os.environ["XLA_FLAGS"] = flags
     if found:
         return int(found.group(1))
-    if xb.backends_are_initialized():
+    if started:
         import jax
 
         have = jax.local_device_count()

@@ -86,9 +86,10 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
              u_limit: float | None = None, allow_diverged: str = "none", max_saturation: float = 0.0,
-             setup: Setup | None = None, scenario: Scenario = MATCHED, t_final: float | None = None, t_settle: float | None = None,
-             solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
-             max_steps: int = DEFAULT_MAX_STEPS, progress: bool = False) -> Validation:
+             setup: Setup | None = None, scenario: Scenario = MATCHED, t_final: float | None = None,
+             t_settle: float | None = None, solver=DEFAULT_SOLVER, rtol: float = DEFAULT_RTOL,
+             atol: float = DEFAULT_ATOL, dt: float | None = None, max_steps: int = DEFAULT_MAX_STEPS,
+             progress: bool = False) -> Validation:
     """Step back from the tuned point toward the start until a validation batch holds.
 
     A finite training batch cannot reveal the rare case that the tuned gains
