@@ -8,10 +8,14 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
 
 1. **Tune** with ``ej.tune`` from the controller's starting gains, with the
    same loss, peak screen, budget (steps x cases x --t-final), training key
-   stream, validation batch and selection rule (``ej.select_validated``, else
-   ``ej.back_off``; gains hold when no validation case fails, none exceeds
-   30 mA, and none sits at the rail for a positive time) for every
-   controller.  The space is the controller's default one
+   stream, validation batch and selection rule (``ej.select_validated``, the start
+   among its candidates, else ``ej.back_off``; gains hold when no validation
+   case fails, none exceeds 30 mA, and none sits at the rail for a positive
+   time) for every controller.  Under the realistic loop's clip a training
+   trial is refused when a case spends more than --max-saturation of its run
+   at the loss' current limit (``tune``'s ``max_saturation``): the clipped
+   current has no gradient past the rail, so the loss cannot steer such a
+   trial back.  The space is the controller's default one
    (``ej.gain_space``): the gains a variant never reads stay out of it.  In
    the matched loop the ARC family starts from the design notes' gains with
    the initialization filter's pole at --filter-pole, PID from
@@ -125,6 +129,8 @@ def _tune(controller, start, scenario, validation, args, key):
                   learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
                   u_limit=args.u_margin * ej.VALVE_CURRENT_LIMIT,
                   max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
+                  # under a clip the railing current has no gradient: refuse a railing trial outright
+                  max_saturation=args.max_saturation if scenario.u_max is not None else 1.0,
                   loss=ej.TuneLoss(peak=args.peak), progress=True)
     kw = dict(allow_diverged=allowed, scenario=scenario, t_final=args.heldout_t_final, progress=True)
     chosen = ej.select_validated(res, validation, n_best=args.n_best, **kw)
@@ -193,7 +199,7 @@ def tables(report: dict) -> str:
                 "| rejected steps | wall [s] |", "|---|---:|---:|---|---:|---:|---:|"]
         for c, r in rows.items():
             sel = r["selection"]
-            kept = (f"step {sel['step']}" if sel["step"] is not None else
+            kept = ("start" if sel["step"] == 0 else f"step {sel['step']}" if sel["step"] is not None else
                     f"back-off {sel['fraction']:g}" if sel["fraction"] is not None else "start")
             out.append(f"| {LABELS[c]} | {len(r['space'])} | {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
                        f"| {kept} | {_fmt(_selected(r)['mean_rms_e'], 1e6)} | {r['n_rejected']} | {r['wall_s']:.0f} |")
@@ -258,6 +264,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--heldout", type=int, default=128, help="held-out cases (the same for every controller)")
     ap.add_argument("--realistic-start", choices=("tuned", "default"), default="tuned",
                     help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
+    ap.add_argument("--max-saturation", type=float, default=0.0,
+                    help="in a clipped loop, the longest time a training case may spend at the loss' current "
+                         "limit, as a fraction of its run (a trial beyond it is refused)")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
     ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")

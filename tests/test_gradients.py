@@ -43,7 +43,7 @@ def test_forward_and_reverse_mode_through_the_adaptive_solve_agree(objective):
     o = objective
     out = {}
     for mode in ("forward", "reverse"):
-        value, grad, (terms, n_diverged) = o["programs"][mode](o["flat"], o["cases"])
+        value, grad, (terms, n_diverged, _) = o["programs"][mode](o["flat"], o["cases"])
         assert int(n_diverged) == 0 and np.all(np.isfinite(grad))
         out[mode] = (float(value), np.asarray(grad))
     primal, no_grad, _ = o["programs"]["primal"](o["flat"], o["cases"])
@@ -81,12 +81,13 @@ def test_loss_program_metrics_are_the_batch_runs_and_bad_modes_raise(objective):
     o = objective
     program = o["programs"]["primal"]
     m = program.metrics(o["flat"], o["cases"])
-    value, _, (terms, n_diverged) = program(o["flat"], o["cases"])
+    value, _, (terms, n_diverged, max_sat) = program(o["flat"], o["cases"])
     # the per-case metrics the loss is made of: its terms recomputed from them (two programs:
     # equal to the tolerance, as above)
     again = LOSS.terms(m, program.base, program.base, 0.01)
     assert float(again["total"]) == pytest.approx(float(value), rel=1e-8)
     assert int(n_diverged) == int(np.sum(np.asarray(m.diverged)))
+    assert float(max_sat) == float(np.max(np.where(np.asarray(m.failed), 0.0, np.asarray(m.sat_frac))))
     assert np.all(np.asarray(m.n_steps) > 0) and np.all(np.asarray(m.t_end) == pytest.approx(T_FINAL))
     with pytest.raises(ValueError, match="mode must be one of"):
         ej.loss_program(o["cases"], "arc", "backward")

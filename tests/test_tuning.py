@@ -188,19 +188,27 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     np.testing.assert_array_equal(jax.grad(error)(rms), [1 / 3 / 1e-6, 0.0, 0.0])
 
 
-def test_steps_with_more_diverged_cases_than_tolerated_are_rejected(gains):
-    # the evaluation's tolerance and _tune_step's decision alone, on a stub gradient that reports one diverged case
+def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(gains):
+    # the evaluation's tolerances and _tune_step's decision alone, on a stub gradient that reports one
+    # diverged case and a case at the counted current for 40 % of its run
     space = ej.gain_space("arc", params=("kp", "k2"))
     flat, unravel = ravel_pytree(space.encode(gains))
     opt = optax.sgd(0.1)
-    stub = lambda trial, cases: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1))  # noqa: E731
+    stub = lambda trial, cases: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1, 0.4))  # noqa: E731
     state = _train._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
-    strict, tolerant = (_train._tune_step(state, _train._evaluator(stub, None, lambda key, n: jnp.zeros(n),
-                                                                   jax.random.key(0), 2, m, flat, 0.03),
-                                          opt, space, unravel, 6) for m in (0, 1))
+
+    def step(max_diverged, max_saturation=1.0):
+        evaluate = _train._evaluator(stub, None, lambda key, n: jnp.zeros(n), jax.random.key(0), 2, max_diverged,
+                                     flat, 0.03, max_saturation)
+        return _train._tune_step(state, evaluate, opt, space, unravel, 6)
+
+    strict, tolerant, railing, rail_ok = step(0), step(1), step(1, 0.3), step(1, 0.4)
     assert strict.log["accepted"] == [False] and strict.scale == 0.5 and strict.log["loss"] == [None]
     assert tolerant.log["accepted"] == [True] and tolerant.log["loss"] == [pytest.approx(2.0)]
+    assert railing.log["accepted"] == [False] and railing.scale == 0.5 and rail_ok.log["accepted"] == [True]
+    with pytest.raises(ValueError, match="max_saturation"):
+        ej.tune(jax.random.key(0), "arc", max_saturation=-0.1, **TUNE)
     # Adam/SGD see the gradient of log(loss): 2 / 2
     np.testing.assert_allclose(tolerant.update, -0.1 * np.ones(2))
 
@@ -303,6 +311,20 @@ def test_back_off_steps_toward_the_start_until_the_validation_batch_holds():
     assert set(by_step) == {0, 1} and picked.step == min(by_step, key=by_step.get)
     assert ej.gains_to_dict(picked.gains) == ej.gains_to_dict(res.gains_at(picked.step))
     assert ej.select_validated(res, val, n_best=1, u_limit=1e-9, **kw).gains is None
+    # the start is always a candidate, though neither the best training loss nor the last point
+    moved = res.trials.copy()
+    moved[1, sorted(res.params).index("kp")] -= 3.0  # kp / e^3 (the flat order is the sorted names)
+    ranked = res._replace(trials=moved, loss=np.array([9.0, 1.0]), accepted=np.array([True, True]))
+    kept = ej.select_validated(ranked, val, n_best=1, u_limit=1.0, **kw)
+    rms = {t["step"]: t["mean_rms_e"] for t in kept.tried}
+    assert set(rms) == {0, 1} and rms[0] != rms[1] and kept.step == min(rms, key=rms.get)
+    chosen = res.initial_gains if kept.step == 0 else ranked.gains_at(1)
+    assert ej.gains_to_dict(kept.gains) == ej.gains_to_dict(chosen)
+    # a start that holds is kept where the other candidate does not: u_limit between their peaks
+    peaks = {t["step"]: t["max_u"] for t in kept.tried}
+    assert peaks[0] != peaks[1]
+    between = ej.select_validated(ranked, val, n_best=1, u_limit=0.5 * (peaks[0] + peaks[1]), **kw)
+    assert between.step == min(peaks, key=peaks.get)
 
 
 def test_under_a_clip_the_validation_counts_the_time_at_the_rail():

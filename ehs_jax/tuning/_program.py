@@ -32,7 +32,7 @@ def _decode(space: GainSpace, base, flat):
 
 
 def _loss_fn(static, init_trajectory, space: GainSpace, loss, mesh, traced, base, flat, cases: Cases):
-    """The loss at flat parameters over a batch, and (terms, number of DIVERGED cases).
+    """The loss at flat parameters over a batch, and (terms, number of failed cases, their max sat_frac).
 
     loss: a :class:`TuneLoss` or :class:`PeakScreen` (anything whose
     ``terms(metrics, gains, gains0, u_limit)`` gives a dict with "total").
@@ -52,11 +52,14 @@ def _loss_fn(static, init_trajectory, space: GainSpace, loss, mesh, traced, base
     terms = loss.terms(metrics, gains, base, traced.u_limit)
     # a count (a sum), not an OR of status bits: CPU collectives of sharded batches have no OR
     n_diverged = jnp.sum(metrics.failed.astype(jnp.int32))
-    return terms["total"], (terms, n_diverged)
+    # the longest time at the counted current among the cases that finished: under a clip the
+    # clipped current has no gradient past the rail, so a railing trial is told by this count
+    max_sat = jnp.max(jnp.where(metrics.failed, 0.0, metrics.sat_frac))
+    return terms["total"], (terms, n_diverged, max_sat)
 
 
 def _value_and_grad_impl(static, init_trajectory, space, loss, gradient, mesh, traced, base, flat, cases):
-    """(loss, d loss / d flat, (terms, n_diverged)) by forward or reverse mode; no gradient (None) for "primal".
+    """(loss, d loss / d flat, (terms, n_diverged, max_sat_frac)) by forward or reverse mode; no gradient (None) for "primal".
 
     Reverse mode leaves the cases to XLA's automatic partitioning: diffrax's
     checkpointed loop cannot be traced inside ``shard_map`` (equinox's
@@ -109,11 +112,13 @@ def resolve_gradient(gradient: str, n_cases: int) -> str:
 class LossProgram(NamedTuple):
     """The batch loss of one tuning configuration, or its gradient, as :func:`tune` evaluates it.
 
-    ``program(flat, cases) -> (loss, d loss / d flat, (terms, n_diverged))``
+    ``program(flat, cases) -> (loss, d loss / d flat, (terms, n_diverged, max_sat_frac))``
     with flat (n_params,) the raveled :class:`GainSpace` parameters
     (``flat0`` at the base gains), cases a batch of the size it was built
     for, loss the scalar of ``loss.terms(...)["total"]``, terms that dict,
-    n_diverged the number of DIVERGED cases; the gradient is None in mode
+    n_diverged the number of failed cases (DIVERGED, or stopped by the
+    integrator), max_sat_frac the largest fraction of a run at or beyond
+    the counted current among the others; the gradient is None in mode
     "primal".  ``program.metrics(flat, cases)`` gives every case's
     :class:`CaseMetrics` at flat, ``program.lower(flat, cases)`` the
     lowered program (e.g. for ``.compile().memory_analysis()``).  One

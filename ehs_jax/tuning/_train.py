@@ -81,8 +81,8 @@ class _State(NamedTuple):
 
 
 def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_diverged: int, start,
-               u_limit: float):
-    """evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence within tolerance?).
+               u_limit: float, max_saturation: float = 1.0):
+    """evaluate(trial, step) -> (loss, d loss / d trial, terms, failures and time at the rail within tolerance?).
 
     The step's batch is ``sampler(fold_in(key, step), batch_size)``; a
     :class:`PeakScreen` (screen_parts = (screen, run, value_and_grad)) adds
@@ -96,8 +96,8 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
 
     def evaluate(trial, step):
         k = jax.random.fold_in(key, step)
-        value, grad, (terms, n_diverged) = fetch(value_and_grad(trial, sampler(k, batch_size)))
-        terms, ok = dict(terms), int(n_diverged) <= max_diverged
+        value, grad, (terms, n_diverged, max_sat) = fetch(value_and_grad(trial, sampler(k, batch_size)))
+        terms, ok = dict(terms), int(n_diverged) <= max_diverged and float(max_sat) <= max_saturation
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
         pool = sampler(jax.random.fold_in(k, 1), screen.cases)
@@ -159,7 +159,7 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
-         max_backtracks: int = 6, max_diverged: int = 0, t_final: float | None = None, solver=DEFAULT_SOLVER,
+         max_backtracks: int = 6, max_diverged: int = 0, max_saturation: float = 1.0, t_final: float | None = None, solver=DEFAULT_SOLVER,
          rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
          max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
@@ -203,6 +203,12 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
       max_diverged: a trial whose batch has more failed cases (DIVERGED, or
         stopped by the integrator: MAX_STEPS) than this is rejected (default 0; a baseline that already diverges on some plants
         at its starting gains needs a tolerance to move at all).
+      max_saturation: a trial whose batch has a case (of those that finish)
+        at or beyond u_limit for more than this fraction of its run is
+        rejected (default 1.0: never).  Under a clip (a scenario's u_max) the
+        clipped current has no gradient past the rail, so the loss cannot
+        steer a railing trial back; this refuses it, as validation does
+        (:func:`select_validated`'s ``max_saturation``).
       devices: the batch is sharded over these (default those of
         ``jax.devices()`` that divide batch_size: every process's, across processes).
         Across processes every process holds the same gains after every step,
@@ -219,6 +225,8 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
     _check(n_steps, batch_size, gradient, checkpoint_every)
     if not isinstance(max_diverged, int) or max_diverged < 0:
         raise ValueError(f"max_diverged must be an int >= 0, got {max_diverged!r}")
+    if not 0 <= max_saturation <= 1:
+        raise ValueError(f"max_saturation must be a fraction of the run in [0, 1], got {max_saturation!r}")
     setup = default_setup() if setup is None else setup
     u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space
@@ -248,12 +256,12 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
     evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, max_diverged, flat0,
-                          u_limit)
+                          u_limit, max_saturation)
 
     # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, value_and_grad.mode, key,
                      t_final, numerics, scenario, base)
-    config.update(max_diverged=max_diverged, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
+    config.update(max_diverged=max_diverged, max_saturation=max_saturation, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
                   u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
     if screen is not None:
         config["screen_gradient"] = screen_parts[2].mode

@@ -59,8 +59,12 @@ class _Run(NamedTuple):
 
 
 def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_diverged: str,
-               max_saturation: float, run: _Run):
-    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list) on a validation batch."""
+               max_saturation: float, run: _Run, start_label: dict):
+    """(evaluate(gains, **label) -> summary, holds(summary) -> bool, tried list, start summary or None).
+
+    The starting gains are evaluated first, labelled ``start_label``, where
+    ``allow_diverged="start"`` needs their failures.
+    """
     u_limit = counted_current(u_limit, scenario=run.scenario, setup=default_setup() if run.setup is None else run.setup)
     if allow_diverged not in ("none", "start"):
         raise ValueError(f"allow_diverged must be 'none' or 'start', got {allow_diverged!r}")
@@ -74,14 +78,15 @@ def _validator(result: "TuneResult", cases: Cases, u_limit: float | None, allow_
         tried.append({**label, **heldout_summary(res.metrics)})
         return tried[-1]
 
-    allowed = evaluate(result.initial_gains, fraction=0.0)["n_failed"] if allow_diverged == "start" else 0
+    start = evaluate(result.initial_gains, **start_label) if allow_diverged == "start" else None
+    allowed = 0 if start is None else start["n_failed"]
 
     def holds(summary):
         # under a clip at u_limit, max |u| <= u_limit always holds: the time at the rail is what is left to check
         return (summary["n_failed"] <= allowed and summary["max_u"] is not None and summary["max_u"] <= u_limit
                 and summary["max_sat_frac"] <= max_saturation)
 
-    return evaluate, holds, tried
+    return evaluate, holds, tried, start
 
 
 def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.7, 0.6, 0.5),
@@ -107,7 +112,8 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
     and progress: how the batch runs, as in :func:`~ehs_jax.run_batch`.
     """
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, max_saturation, run)
+    evaluate, holds, tried, _ = _validator(result, cases, u_limit, allow_diverged, max_saturation, run,
+                                           {"fraction": 0.0})
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
     for s in fractions:
@@ -126,24 +132,31 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
 
     Fresh batches make the training loss noisy, and the peak-current terms
     make the last iterate wander, so the last point is not always the best
-    one visited.  This validates the final accepted point and the
-    ``n_best`` accepted trial points of lowest training loss on ``cases``
-    (a batch disjoint from the held-out one) and returns the one of lowest
-    mean rms_e among those that hold (as in :func:`back_off`); ``gains`` is
-    None if none holds.  ``tried`` lists each with its ``step``.  The batch
-    runs as in :func:`back_off`.
+    one visited.  This validates the starting gains (step 0), the final
+    accepted point and the ``n_best`` accepted trial points of lowest
+    training loss on ``cases`` (a batch disjoint from the held-out one) and
+    returns the one of lowest mean rms_e among those that hold (as in
+    :func:`back_off`): step 0 and the starting gains where no step improves
+    on them; ``gains`` is None if none holds.  ``tried`` lists each with its
+    ``step``.  The batch runs as in :func:`back_off`.
     """
     if not isinstance(n_best, int) or n_best < 1:
         raise ValueError(f"n_best must be a positive int, got {n_best!r}")
     run = _Run(setup, scenario, t_final, t_settle, solver, rtol, atol, dt, max_steps, progress)
-    evaluate, holds, tried = _validator(result, cases, u_limit, allow_diverged, max_saturation, run)
+    evaluate, holds, tried, start = _validator(result, cases, u_limit, allow_diverged, max_saturation, run,
+                                               {"step": 0, "fraction": 0.0})
+    if start is None:
+        start = evaluate(result.initial_gains, step=0, fraction=0.0)
     accepted = np.flatnonzero(result.accepted)
     order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
     steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
+    # step 0's trial point is the start itself (up to the space's round trip): validated once, as the start
+    candidates = [(0, result.initial_gains, start)] + [(i, None, None) for i in steps if i != 0]
     best, best_step, best_rms = None, None, np.inf
-    for i in steps:
-        gains = result.gains_at(i)
-        summary = evaluate(gains, step=i)
+    for i, gains, summary in candidates:
+        if summary is None:
+            gains = result.gains_at(i)
+            summary = evaluate(gains, step=i)
         if holds(summary) and summary["mean_rms_e"] is not None and summary["mean_rms_e"] < best_rms:
             best, best_step, best_rms = gains, i, summary["mean_rms_e"]
     return Validation(best, None, tried, best_step)
