@@ -8,14 +8,19 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
 
 1. **Tune** with ``ej.tune`` from the controller's starting gains, with the
    same loss, peak screen, budget (steps x cases x --t-final), training key
-   stream, validation batch and selection rule (``ej.select_validated``, the start
-   among its candidates, else ``ej.back_off``; gains hold when no validation
-   case fails, none exceeds 30 mA, and none sits at the rail for a positive
-   time) for every controller.  Under the realistic loop's clip a training
-   trial is refused when a case spends more than --max-saturation of its run
-   at the loss' current limit (``tune``'s ``max_saturation``): the clipped
-   current has no gradient past the rail, so the loss cannot steer such a
-   trial back.  The space is the controller's default one
+   stream, validation batch and selection rule for every controller:
+   ``ej.select_validated`` (the start among its candidates), else
+   ``ej.back_off``.  Gains hold when no validation case fails, none exceeds
+   30 mA, and none sits at the 30 mA rail longer than the start's longest
+   (for a start that never reaches it: never, for a positive time).  Where
+   the start already fails on validation cases, a training batch may keep up
+   to a quarter of its cases failed and validation tolerates as many
+   failures as the start (``allow_diverged="start"``); otherwise none.
+   Under the realistic loop's clip the loss counts the current the law
+   demands beyond 30 mA (``u_excess``: the clipped current has no
+   derivative past the rail), and a training trial whose batch rails longer
+   than the start did on validation is refused (``tune``'s
+   ``max_saturation``).  The space is the controller's default one
    (``ej.gain_space``): the gains a variant never reads stay out of it.  In
    the matched loop the ARC family starts from the design notes' gains with
    the initialization filter's pole at --filter-pole, PID from
@@ -23,10 +28,6 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
    gains tuned in the matched loop (--realistic-start tuned): at the default
    gains the 2 kHz sampled loop railed at the 30 mA clip, a limit cycle
    whose gradient is not finite over the horizon (docs/results/campaign.md).
-   One rule for every controller: where the starting gains already fail on
-   validation cases, a training batch may keep up to a quarter of its cases
-   failed and validation tolerates as many failures as the start
-   (``allow_diverged="start"``); otherwise none.
 2. **Held out**: the same held-out cases (a key disjoint from training) for
    every controller, at its default gains and at the gains tuned in either
    loop, simulated in both loops (the transfer of tuned gains), over
@@ -118,21 +119,26 @@ def _evaluate(cases, controller, gains, scenario, t_final, chunk) -> tuple[dict,
 def _tune(controller, start, scenario, validation, args, key):
     """(gains, record) of one controller tuned in one scenario."""
     t0 = time.perf_counter()
-    # the one tolerance rule: a start that already fails on validation cases may keep failing
+    # the one tolerance rule: what the start already fails on validation (failed cases, time at the
+    # rail) the tuned gains may fail, no worse
     at_start, _, finished = _evaluate(validation, controller, start, scenario, args.heldout_t_final, args.chunk)
     fails_at_start = int((~finished).sum())
     allowed = "start" if fails_at_start else "none"
+    rail_at_start = at_start["max_sat_frac"] or 0.0
+    clipped = scenario.u_max is not None
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
                             weight=args.peak, pressure_limit=args.pressure_limit)
               if args.screen_cases else None)
     res = ej.tune(key, controller, gains=start, scenario=scenario, n_steps=args.steps, batch_size=args.cases,
                   learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
-                  u_limit=args.u_margin * ej.VALVE_CURRENT_LIMIT,
+                  # a clip holds the current at 30 mA itself: the loss counts the demand beyond it
+                  u_limit=ej.VALVE_CURRENT_LIMIT if clipped else args.u_margin * ej.VALVE_CURRENT_LIMIT,
                   max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
-                  # under a clip the railing current has no gradient: refuse a railing trial outright
-                  max_saturation=args.max_saturation if scenario.u_max is not None else 1.0,
+                  # under a clip a trial that rails longer than the start did is refused outright
+                  max_saturation=rail_at_start if clipped else 1.0,
                   loss=ej.TuneLoss(peak=args.peak), progress=True)
-    kw = dict(allow_diverged=allowed, scenario=scenario, t_final=args.heldout_t_final, progress=True)
+    kw = dict(allow_diverged=allowed, max_saturation=rail_at_start, scenario=scenario,
+              t_final=args.heldout_t_final, progress=True)
     chosen = ej.select_validated(res, validation, n_best=args.n_best, **kw)
     if chosen.gains is None:  # no visited point holds: step back from the last one toward the start
         chosen = ej.back_off(res, validation, fractions=FRACTIONS, **kw)
@@ -264,14 +270,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--heldout", type=int, default=128, help="held-out cases (the same for every controller)")
     ap.add_argument("--realistic-start", choices=("tuned", "default"), default="tuned",
                     help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
-    ap.add_argument("--max-saturation", type=float, default=0.0,
-                    help="in a clipped loop, the longest time a training case may spend at the loss' current "
-                         "limit, as a fraction of its run (a trial beyond it is refused)")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
     ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")
     ap.add_argument("--peak", type=float, default=100.0, help="weight of the peak-current terms")
-    ap.add_argument("--u-margin", type=float, default=0.9, help="the loss's current limit as a fraction of 30 mA")
+    ap.add_argument("--u-margin", type=float, default=0.9,
+                    help="the loss's current limit as a fraction of 30 mA, where no clip holds the current")
     ap.add_argument("--screen-cases", type=int, default=128, help="fresh cases screened per step for peaks (0: off)")
     ap.add_argument("--screen-horizon", type=float, default=0.1, help="screened horizon [s]")
     ap.add_argument("--screen-top-k", type=int, default=8)

@@ -159,6 +159,15 @@ def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_res
     np.testing.assert_allclose(low.sat_frac, crossing.mean(), rtol=1e-12)
     np.testing.assert_allclose(low.u_excess, np.sqrt(np.mean(np.maximum(np.abs(u) - limit, 0) ** 2)), rtol=1e-10)
     np.testing.assert_allclose(m.u_excess[1], np.sqrt(np.mean(np.maximum(np.abs(u) - 0.03, 0) ** 2)), atol=1e-15)
+    # under a clip at that limit: the applied current stops at the rail, the excess is the demand's beyond it
+    clipped = _single(drift_cases.case(1), save_every=1, u_limit=limit, u_max=limit)
+    u_clip, u_cmd = np.asarray(clipped.u), np.asarray(clipped.u_cmd)
+    np.testing.assert_array_equal(u_clip, np.clip(u_cmd, -limit, limit))
+    assert np.max(np.abs(u_cmd)) > 1.1 * limit and clipped.metrics.max_u == pytest.approx(limit, rel=1e-15)
+    np.testing.assert_allclose(clipped.metrics.u_excess, np.sqrt(np.mean(np.maximum(np.abs(u_cmd) - limit, 0) ** 2)),
+                               rtol=1e-10)
+    np.testing.assert_allclose(clipped.metrics.sat_frac, np.mean(np.abs(u_clip) >= limit), rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(sol.u_cmd), u)  # no clip: the demand is the current
     ratio = np.asarray(sol.V4)[1:] / np.asarray(sol.V4_bound)[1:]
     np.testing.assert_allclose(m.max_V4_ratio[1], np.max(ratio), rtol=1e-10)
     assert float(m.max_V4_ratio[1]) <= 1.0  # Theorem 1 A on a matched case

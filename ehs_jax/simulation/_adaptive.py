@@ -147,7 +147,7 @@ def _closed_loop(static, t, y, traced):
     ds, rec = loop.rhs(t, unflatten_state(y, nx))
     late = (t >= traced.t_settle).astype(y.dtype)
     V4 = loop.V4(rec.V4)
-    u2, excess2, sat, abs_u = current_channels(rec.u, loop.traced.u_limit)
+    u2, excess2, sat, abs_u = current_channels(rec.u, rec.u_cmd, loop.traced.u_limit)
     q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, at_force_limit(loop, rec.x)])
     return jnp.concatenate([flatten_state(ds), q]), rec
 
@@ -269,7 +269,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         s_new = s._replace(x=y_end[:nx], xi=s.xi + Ts * (meas[0] - r[0]), theta_hat=s.theta_hat + Ts * thd,
                            ed=loop.transition @ s.ed)
         V4 = loop.V4(rec.V4)
-        u2, excess2, sat, abs_u = current_channels(u, loop.traced.u_limit)
+        u2, excess2, sat, abs_u = current_channels(u, rec.u_cmd, loop.traced.u_limit)
         interval = jnp.stack([y_end[nx], u2 * Ts, excess2 * Ts, sat * Ts, abs_u * Ts, V4 * Ts, y_end[nx + 1]])
         at_instant = _Maxima(jnp.where(t >= traced.t_settle, jnp.abs(rec.e), 0.0), abs_u, loop.bound_ratio(t, V4),
                              loop.force_ratio(rec.x))

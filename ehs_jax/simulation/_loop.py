@@ -47,6 +47,7 @@ class Record(NamedTuple):
     z: Array
     u_a: Array
     u_s: Array
+    u_cmd: Array  # the law's current before any clip [A] (u where none)
 
 
 PLANTS = ("paper", "two-chamber")
@@ -167,12 +168,12 @@ class Loop(NamedTuple):
         return self.traced.noise_std * jax.random.normal(key, (4,), dtype=self.traced.x0.dtype)
 
     def control(self, meas, xi, theta_hat, r):
-        """(u applied, theta_hat_dot, (V4, z, u_a, u_s))."""
+        """(u applied, theta_hat_dot, (V4, z, u_a, u_s, u commanded))."""
         d = self.traced
         out = self.static.law.control(meas, xi, theta_hat, r, model=d.model, gains=d.gains, bounds=d.bounds,
                                   variant=d.config, partials=self.static.partials)
         u = jnp.clip(out.u, -d.u_max, d.u_max) if self.static.saturate else out.u
-        return u, out.theta_hat_dot, (out.V4, out.z, out.u_a, out.u_s)
+        return u, out.theta_hat_dot, (out.V4, out.z, out.u_a, out.u_s, out.u)
 
     @property
     def _xv(self) -> int:
@@ -276,9 +277,9 @@ class Loop(NamedTuple):
 
     def record(self, t, s, r, u, law):
         x_ref = self.ref(t)[0]
-        V4, z, u_a, u_s = law
+        V4, z, u_a, u_s, u_cmd = law
         x = self.to_physical(s.x)
-        return Record(x, u, x[0] - x_ref, x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s)
+        return Record(x, u, x[0] - x_ref, x[0] - r[0], x_ref, V4, s.theta_hat, z, u_a, u_s, u_cmd)
 
     def step(self, s: LoopState, k):
         """One control update k -> k+1: (next state, record at step start)."""

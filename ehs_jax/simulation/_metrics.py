@@ -36,10 +36,15 @@ def safe_sqrt(x: Array) -> Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def current_channels(u: Array, u_limit: Array) -> tuple[Array, Array, Array, Array]:
-    """The integrands of the current's metrics at one instant: (u^2, (|u| - u_limit)_+^2, [|u| >= u_limit], |u|)."""
+def current_channels(u: Array, u_cmd: Array, u_limit: Array) -> tuple[Array, Array, Array, Array]:
+    """The integrands of the current's metrics at one instant: (u^2, (|u_cmd| - u_limit)_+^2, [|u| >= u_limit], |u|).
+
+    u is the applied current, u_cmd the law's before any clip: under a clip
+    the applied current stops at the rail and has no derivative beyond it,
+    while the demand past the rail is what the gains can reduce.
+    """
     abs_u = jnp.abs(u)
-    over = jnp.maximum(abs_u - u_limit, 0.0)
+    over = jnp.maximum(jnp.abs(u_cmd) - u_limit, 0.0)
     return u ** 2, over ** 2, (abs_u >= u_limit).astype(u.dtype), abs_u
 
 
@@ -87,7 +92,7 @@ def accumulate(acc: Totals, rec, t: Array, loop) -> Totals:
     """The totals after one more control update at time t [s] with record ``rec``."""
     late = t >= loop.traced.t_settle
     abs_e = jnp.abs(rec.e)
-    u2, excess2, sat, abs_u = current_channels(rec.u, loop.traced.u_limit)
+    u2, excess2, sat, abs_u = current_channels(rec.u, rec.u_cmd, loop.traced.u_limit)
     return Totals(acc.sum_e2 + jnp.where(late, rec.e ** 2, 0.0), acc.n_late + late.astype(abs_e.dtype),
                   jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0)), jnp.maximum(acc.max_u, abs_u),
                   acc.sum_u2 + u2, acc.n_sat + sat, acc.sum_excess2 + excess2, acc.n_all + 1.0,

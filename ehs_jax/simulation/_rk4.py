@@ -17,7 +17,7 @@ from ._solution import CaseMetrics, Status
 def record_zeros(nx: int, dtype) -> Record:
     """A :class:`Record` of zeros for an (nx,) plant state."""
     scalar, three = jnp.zeros((), dtype), jnp.zeros(3, dtype)
-    return Record(jnp.zeros(nx, dtype), scalar, scalar, scalar, scalar, scalar, three, three, scalar, scalar)
+    return Record(jnp.zeros(nx, dtype), scalar, scalar, scalar, scalar, scalar, three, three, scalar, scalar, scalar)
 
 
 def run_fixed_step(loop: Loop, s0: LoopState) -> tuple[CaseMetrics, dict[str, Array] | None]:

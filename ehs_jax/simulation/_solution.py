@@ -77,8 +77,10 @@ class CaseMetrics(NamedTuple):
     rms_u: RMS of u over the run [A] (control effort).
     sat_frac: fraction of the run (adaptive: of the time; RK4: of the control
       updates) with |u| >= u_limit.
-    u_excess: RMS over the run of max(|u| - u_limit, 0) [A]: a differentiable
-      measure of how far u leaves the valve's range (tuning penalizes it).
+    u_excess: RMS over the run of max(|u_cmd| - u_limit, 0) [A], u_cmd the
+      law's current before any clip (u without one): a differentiable measure
+      of how far the demand leaves the valve's range (tuning penalizes it;
+      under a clip the applied current has no derivative past the rail).
     max_V4_ratio: max over the run of V4 / (Theorem 1 A bound (48), from V4_0);
       <= 1 when the theorem's bound holds (0 where the bound is 0, i.e. at
       t = 0 with V4(0) = 0; NaN for PID).
@@ -135,7 +137,8 @@ class Solution(NamedTuple):
     e (n,) = x_L - x_Ld [m]; e1 (n,) = x_L - x1d [m] (x1d: filter output);
     x_ref (n,) = x_Ld [m]; V4 (n,) Lyapunov function (39) at the measured
     state; V4_bound (n,) Theorem 1 A bound (48) from metrics.V4_0; theta_hat (n, 3); z (n, 3) =
-    (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; status ()
+    (z2, z3, z4); u_a, u_s (n,) adaptive and robust parts of u; u_cmd (n,) the
+    law's current before any clip (u_max) [A]; status ()
     int32 :class:`Status` bits; metrics :class:`CaseMetrics` (over the
     whole run, not only the saved points).  V4, V4_bound, z, u_a, u_s are
     NaN for PID.  Control-side values (u, V4, z) at time t are those
@@ -155,6 +158,7 @@ class Solution(NamedTuple):
     z: Array
     u_a: Array
     u_s: Array
+    u_cmd: Array
     status: Array
     metrics: CaseMetrics
 

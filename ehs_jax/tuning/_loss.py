@@ -34,7 +34,9 @@ class TuneLoss(NamedTuple):
         cases) or "max" over the batch of rms_e after t_settle;
       effort * mean(rms_u / u_limit);
       saturation * mean(u_excess / u_limit), u_excess the RMS of
-        max(|u| - u_limit, 0) (zero while u stays in range);
+        max(|u_cmd| - u_limit, 0), u_cmd the law's current before any clip
+        (zero while the demand stays in range; under a clip it is what
+        steers a trial off the rail);
       bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
         ultimate bound on V4, tightened along with the measured error (ARC only);
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the

@@ -116,6 +116,8 @@ def back_off(result: "TuneResult", cases: Cases, *, fractions=(1.0, 0.9, 0.8, 0.
                                            {"fraction": 0.0})
     space, base = result.space, result.initial_gains
     p0, p1 = space.encode(base), {k: jnp.asarray(v) for k, v in result.params.items()}
+    if all(np.array_equal(p0[k], p1[k]) for k in p0):
+        fractions = tuple(fractions)[:1]  # no step was taken: every fraction is the start
     for s in fractions:
         gains = jax.device_get(space.decode({k: p0[k] + s * (p1[k] - p0[k]) for k in p0}, base))
         if holds(evaluate(gains, fraction=float(s))):
