@@ -299,7 +299,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     zero = jnp.zeros((), dtype)
 
     def kept0_of(carry):
-        zero_rec = loop.record(zero, carry.s, loop.r(zero, carry.s.ed), zero, (zero, jnp.zeros(3, dtype), zero, zero))
+        zero_rec = loop.record(zero, carry.s, loop.r(zero, carry.s.ed), zero, (zero, jnp.zeros(3, dtype), zero, zero, zero))
         return {f: jnp.zeros_like(getattr(zero_rec, f)) for f in keep}
 
     c0 = _Carry(s0, _Maxima(zero, zero, zero, zero), jnp.zeros(_NQ, dtype), jnp.zeros((), jnp.int32),
