@@ -1,4 +1,4 @@
-"""Atomic result files: an interrupted run never leaves a half-written JSON, PNG or checkpoint."""
+"""Result files: atomic writes (an interrupted run never leaves a half-written JSON, PNG or checkpoint) and their stamp."""
 
 from __future__ import annotations
 
@@ -6,12 +6,13 @@ import contextlib
 import dataclasses
 import json
 import os
+import subprocess
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path", "params_to_dict"]
+__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path", "params_to_dict", "git_commit"]
 
 
 def _plain_file_mode() -> int:
@@ -57,3 +58,16 @@ def params_to_dict(params) -> dict:
         value = np.asarray(getattr(params, name), dtype=float)
         out[name] = value.tolist() if value.ndim else float(value)
     return out
+
+
+def git_commit(cwd: Path | None = None) -> str:
+    """The short hash of the checkout's HEAD that a result was made at ("unknown" outside a git checkout).
+
+    cwd: a directory inside the checkout (default the package's own).
+    """
+    where = Path(__file__).resolve().parent if cwd is None else Path(cwd)
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=where, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"

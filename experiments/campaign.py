@@ -52,7 +52,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -71,7 +70,7 @@ import numpy as np  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import atomic_path, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import atomic_path, git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
 from robustness import paired_comparisons  # noqa: E402  (one definition for both studies)
 
 CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
@@ -79,14 +78,6 @@ LABELS = ej.CONTROLLER_LABELS
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4, 0.25)
 """Fractions of the tuned step (in the tuning space) the back-off tries, largest first."""
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def _fmt(value, scale: float) -> str:
@@ -300,7 +291,7 @@ def main(argv=None) -> dict:
                          "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
                          "u_limit": ej.VALVE_CURRENT_LIMIT, "scenarios": {s: SCENARIOS[s]._asdict()
                                                                           for s in args.scenarios},
-                         "commit": _commit(), "machine": platform.machine(), "devices": jax.device_count(),
+                         "commit": git_commit(), "machine": platform.machine(), "devices": jax.device_count(),
                          "jax": jax.__version__},
               "tuning": {}, "heldout": {}, "paired": {}, "wall_s": {}}
     tuned, cases_out = {}, {}

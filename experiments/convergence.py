@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -40,7 +39,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
 
 ENGINES = {
     **{f"rk4 dt={dt:g}": dict(solver="rk4", dt=dt, stages="unrolled") for dt in (2e-5, 1e-5, 5e-6)},
@@ -122,11 +121,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--gains", type=Path, default=Path("results/tune/arc_gains.json"))
     ap.add_argument("--out", type=Path, default=Path("results/convergence"))
     args = ap.parse_args(argv)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     reference = dict(solver="dopri8", rtol=args.ref_rtol, atol=args.ref_rtol, max_steps=2_000_000)
     report = {"config": {"cases": args.cases, "t_final": args.t_final, "reference": reference,
                          "repeats": args.repeats, "devices": N_DEVICES, "machine": platform.machine(),
-                         "jax": jax.__version__, "commit": commit,
+                         "jax": jax.__version__, "commit": git_commit(),
                          "default_engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL,
                                             "atol": ej.DEFAULT_ATOL}},
               "benchmarks": {}}

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import git_commit, params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,14 +132,6 @@ def _figure(freq: dict, loop: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("results/two_chamber"))
@@ -154,7 +145,7 @@ def main(argv=None) -> dict:
     freq = _frequencies(ej.PlantParams())
     loop = _closed_loop(setup)
     force = _force_limit(setup, args.cases, jax.random.key(args.seed))
-    report = {"commit": _commit(), "machine": platform.machine(), "devices": N_DEVICES, "jax": jax.__version__,
+    report = {"commit": git_commit(ROOT), "machine": platform.machine(), "devices": N_DEVICES, "jax": jax.__version__,
               "natural_frequency": freq, "closed_loop_departure": loop, "force_limit": force,
               "cylinder_defaults": params_to_dict(ej.CylinderParams()),
               "wall_s": time.perf_counter() - start}

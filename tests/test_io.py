@@ -1,13 +1,15 @@
-"""Atomic result files: complete or absent, never half-written; permissions of a plain file."""
+"""Result files: complete or absent, never half-written; permissions of a plain file; the commit stamp."""
 
 import json
 import os
 import stat
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ehs_jax.io import atomic_path, write_json_atomic
+from ehs_jax.io import atomic_path, git_commit, write_json_atomic
 
 
 def test_json_is_written_whole_with_a_plain_files_permissions(tmp_path):
@@ -33,3 +35,11 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
             raise RuntimeError("interrupted")
     assert json.loads(path.read_text()) == {"old": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_results_are_stamped_with_the_checkout_they_were_made_at(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert git_commit() == head == git_commit(root) and len(head) >= 7
+    assert git_commit(tmp_path) == "unknown"  # not a checkout
