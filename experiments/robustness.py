@@ -51,6 +51,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 from ehs_jax.io import params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
 
 CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
+"""The controllers studied at default gains (default --controllers)."""
+TUNED_CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
+"""Those experiments/campaign.py tunes: the default --controllers with --gains tuned or both."""
 LABELS = ej.CONTROLLER_LABELS
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 SUMMARY = ("rms_e", "max_e", "final_e", "max_u", "sat_frac", "max_V4_ratio", "max_pressure", "force_limit_frac")
@@ -212,6 +215,30 @@ def _figures(out: Path, scenario: str, results: dict, cases, tag: str = "") -> l
     return paths
 
 
+def _budget_figure(out: Path, s_name: str, rows_by_set: dict, starts: int) -> Path:
+    """The worst rms e the search found against its budget, per controller: default dashed, tuned solid."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for gain_set, rows in rows_by_set.items():
+        for c, r in rows.items():
+            wc = r["worst_case"]
+            if wc is None:
+                continue
+            found = np.array([np.nan if v is None else v for v in wc["max_rms_e_by_iteration"]], float)
+            ax.plot(starts * np.arange(1, found.size + 1), found * 1e6, "-" if gain_set == "tuned" else "--",
+                    marker="o", ms=3, color=ej.CONTROLLER_COLORS[c], label=f"{LABELS[c]} {gain_set}")
+    ax.set_yscale("log")
+    ax.set_xlabel("simulations of the worst-case search")
+    ax.set_ylabel("worst rms e found [um]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"{s_name}: the worst case found against the search's budget", fontsize=10)
+    fig.tight_layout()
+    path = out / f"search_budget_{s_name}.png"
+    save_figure_atomic(fig, path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def _save_scenario(args, s_name, results, cases, t_settle, report, tag: str = "") -> list:
     """One scenario's figures, and the JSON so far (a long run interrupted later keeps what it finished)."""
     figures = _figures(args.out, s_name, results, cases, tag) if {"arc", "drc"} <= set(results) else []
@@ -241,7 +268,9 @@ def main(argv=None) -> dict:
                     help="the scenarios to run (default both)")
     ap.add_argument("--search-scenarios", nargs="*", default=list(SCENARIOS), choices=list(SCENARIOS),
                     help="scenarios that get a worst-case search (worst_case is null in the others)")
-    ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
+    ap.add_argument("--controllers", nargs="+", default=None, choices=sorted(set(CONTROLLERS) | set(TUNED_CONTROLLERS)),
+                    help="default: %s; with --gains tuned or both: %s" % (" ".join(CONTROLLERS),
+                                                                          " ".join(TUNED_CONTROLLERS)))
     ap.add_argument("--gains", choices=("default", "tuned", "both"), default="default",
                     help="each controller at its default gains, at the gains tuned in the scenario studied, or both")
     ap.add_argument("--tuned-dir", type=Path, default=Path("results/campaign"),
@@ -250,6 +279,8 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
+    if args.controllers is None:
+        args.controllers = list(CONTROLLERS if args.gains == "default" else TUNED_CONTROLLERS)
     if not ej.distributed.from_arguments(args, [__file__, *(sys.argv[1:] if argv is None else argv)]):
         return {}  # the workers ran the study
     main_process = ej.distributed.is_main()
@@ -337,6 +368,10 @@ def main(argv=None) -> dict:
             del results
         report["scenarios"][s_name]["paired"] = paired_comparisons(per_case, args.controllers, gain_sets)
         if main_process:
+            if s_name in args.search_scenarios:
+                by_set = {g: report["scenarios"][s_name]["controllers" if g == "default" else "tuned_controllers"]
+                          for g in gain_sets}
+                figures.append(_budget_figure(args.out, s_name, by_set, starts))
             write_json_atomic(args.out / "robustness.json", report)
     if not main_process:
         return report
