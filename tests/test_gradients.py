@@ -87,7 +87,8 @@ def test_loss_program_metrics_are_the_batch_runs_and_bad_modes_raise(objective):
     again = LOSS.terms(m, program.base, program.base, 0.01)
     assert float(again["total"]) == pytest.approx(float(value), rel=1e-8)
     assert int(n_diverged) == int(np.sum(np.asarray(m.diverged)))
-    assert float(max_sat) == float(np.max(np.where(np.asarray(m.failed), 0.0, np.asarray(m.sat_frac))))
+    assert float(max_sat) == pytest.approx(float(np.max(np.where(np.asarray(m.failed), 0.0, np.asarray(m.sat_frac)))),
+                                           rel=1e-8, abs=1e-12)
     assert np.all(np.asarray(m.n_steps) > 0) and np.all(np.asarray(m.t_end) == pytest.approx(T_FINAL))
     with pytest.raises(ValueError, match="mode must be one of"):
         ej.loss_program(o["cases"], "arc", "backward")

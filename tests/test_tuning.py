@@ -248,7 +248,7 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
             return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(max_u=max_u)
 
         screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
-        main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0))  # noqa: E731
+        main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0, 0.0))  # noqa: E731
         parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
         sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
         return _train._evaluator(main, parts, sampler, jax.random.key(0), 2, 0, start, 0.03)(trial, 0)
