@@ -122,8 +122,9 @@ def _tune(controller, start, scenario, validation, args, key):
               if args.screen_cases else None)
     res = ej.tune(key, controller, gains=start, scenario=scenario, n_steps=args.steps, batch_size=args.cases,
                   learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
-                  # a clip holds the current at 30 mA itself: the loss counts the demand beyond it
-                  u_limit=ej.VALVE_CURRENT_LIMIT if clipped else args.u_margin * ej.VALVE_CURRENT_LIMIT,
+                  # a clip holds the current at its rail: the loss counts the demand beyond the clip itself
+                  # (None: ej.counted_current's scenario clip)
+                  u_limit=None if clipped else args.u_margin * ej.VALVE_CURRENT_LIMIT,
                   max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
                   # under a clip a trial that rails longer than the start did is refused outright
                   max_saturation=rail_at_start if clipped else 1.0,
@@ -196,7 +197,8 @@ def tables(report: dict) -> str:
                 "| rejected steps | wall [s] |", "|---|---:|---:|---|---:|---:|---:|"]
         for c, r in rows.items():
             sel = r["selection"]
-            kept = ("start" if sel["step"] == 0 else f"step {sel['step']}" if sel["step"] is not None else
+            # step 0 is the start; neither a step nor a fraction: the back-off kept the start too
+            kept = (f"step {sel['step']}" if sel["step"] else
                     f"back-off {sel['fraction']:g}" if sel["fraction"] is not None else "start")
             out.append(f"| {LABELS[c]} | {len(r['space'])} | {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
                        f"| {kept} | {_fmt(_selected(r)['mean_rms_e'], 1e6)} | {r['n_rejected']} | {r['wall_s']:.0f} |")

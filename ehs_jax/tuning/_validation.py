@@ -153,12 +153,11 @@ def select_validated(result: "TuneResult", cases: Cases, *, n_best: int = 3, u_l
     order = accepted[np.argsort(result.loss[accepted], kind="stable")][:n_best]
     steps = list(dict.fromkeys([int(i) for i in order] + ([int(accepted[-1])] if accepted.size else [])))
     # step 0's trial point is the start itself (up to the space's round trip): validated once, as the start
-    candidates = [(0, result.initial_gains, start)] + [(i, None, None) for i in steps if i != 0]
-    best, best_step, best_rms = None, None, np.inf
-    for i, gains, summary in candidates:
-        if summary is None:
+    candidates = [(0, result.initial_gains, start)]
+    for i in steps:
+        if i != 0:
             gains = result.gains_at(i)
-            summary = evaluate(gains, step=i)
-        if holds(summary) and summary["mean_rms_e"] is not None and summary["mean_rms_e"] < best_rms:
-            best, best_step, best_rms = gains, i, summary["mean_rms_e"]
-    return Validation(best, None, tried, best_step)
+            candidates.append((i, gains, evaluate(gains, step=i)))
+    held = [c for c in candidates if holds(c[2]) and c[2]["mean_rms_e"] is not None]
+    step, gains, _ = min(held, key=lambda c: c[2]["mean_rms_e"], default=(None, None, None))
+    return Validation(gains, None, tried, step)
