@@ -188,6 +188,20 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     np.testing.assert_array_equal(jax.grad(error)(rms), [1 / 3 / 1e-6, 0.0, 0.0])
 
 
+def test_the_saturation_term_leaves_out_failed_and_force_limited_cases(gains):
+    # at the stall force the law's demand grows as 1 / g3 (1e4 A here); counted, it would be the loss
+    loss = ej.TuneLoss(saturation=10.0)
+    status = jnp.array([0, 0, int(ej.Status.FORCE_LIMITED), int(ej.Status.DIVERGED)], jnp.int32)
+
+    def saturation(excess):
+        m = ej.CaseMetrics(*(jnp.zeros(4) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)
+        return loss.terms(m._replace(u_excess=excess), gains, gains, 0.03)["saturation"]
+
+    excess = jnp.array([0.003, 0.0, 1e4, 1e4])
+    assert float(saturation(excess)) == pytest.approx(10.0 * 0.003 / 4 / 0.03)
+    np.testing.assert_allclose(jax.grad(saturation)(excess), [10.0 / 4 / 0.03, 10.0 / 4 / 0.03, 0.0, 0.0])
+
+
 def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(gains):
     # the evaluation's tolerances and _tune_step's decision alone, on a stub gradient that reports one
     # diverged case and a case at the counted current for 40 % of its run

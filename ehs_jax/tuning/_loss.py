@@ -36,7 +36,8 @@ class TuneLoss(NamedTuple):
       saturation * mean(u_excess / u_limit), u_excess the RMS of
         max(|u_cmd| - u_limit, 0), u_cmd the law's current before any clip
         (zero while the demand stays in range; under a clip it is what
-        steers a trial off the rail);
+        steers a trial off the rail), and 0 for a failed or force-limited
+        case;
       bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
         ultimate bound on V4, tightened along with the measured error (ARC only);
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
@@ -53,7 +54,10 @@ class TuneLoss(NamedTuple):
     with its rms_e but without its gradient: at the stall force the valve's
     flow gain vanishes, and the derivative measures that corner, not the
     gains (it is orders of magnitude larger than the other cases' and would
-    set the step alone); the pressure term keeps the force headroom.
+    set the step alone); the pressure term keeps the force headroom.  Neither
+    kind of case enters the saturation term: a failed run's demand is that of
+    its blow-up, and at the stall force the law's demand grows as 1 / g3
+    without bound (~1e4 A RMS), a value that would be the whole loss.
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -99,13 +103,14 @@ class TuneLoss(NamedTuple):
         """{name: scalar} of the loss's parts; "total" is their sum."""
         diverged = m.failed
         limited = (m.status & int(Status.FORCE_LIMITED)) != 0
+        informative = ~(diverged | limited)
         rms_e = jnp.where(limited, jax.lax.stop_gradient(m.rms_e), m.rms_e)
         rms_e = jnp.where(diverged, jnp.asarray(self.diverged_rms, m.rms_e.dtype), rms_e)
         out = {"error": self.reduce(rms_e) / self.e_scale}
         if self.effort:
             out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
         if self.saturation:
-            out["saturation"] = self.saturation * jnp.mean(m.u_excess) / u_limit
+            out["saturation"] = self.saturation * jnp.mean(jnp.where(informative, m.u_excess, 0.0)) / u_limit
         if self.peak:
             out["peak"] = self.peak * jnp.max(jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
         if self.pressure:
