@@ -88,7 +88,7 @@ def test_loss_reductions_and_terms(gains):
     assert terms["peak"] == pytest.approx(5.0 * 0.006 / 0.03)  # the worst case's peak, 6 mA over
     assert terms["error"] == pytest.approx(5.5)                    # micrometres
     assert terms["effort"] == pytest.approx(2.0 * 0.006 / 0.03)
-    assert terms["saturation"] == pytest.approx(10.0 * 0.003 / 0.03)
+    assert terms["saturation"] == pytest.approx(10.0 * 0.1 / 1.1)   # x = 0.003 / 0.03 counts as x / (1 + x)
     # halving min(k) doubles eps_V / lambda_V: +log 2 per unit weight
     assert terms["bound"] == pytest.approx(3.0 * np.log(2.0))
     assert terms["total"] == pytest.approx(sum(v for k, v in terms.items() if k != "total"))
@@ -188,19 +188,21 @@ def test_a_diverged_case_counts_as_diverged_rms_without_gradient(gains):
     np.testing.assert_array_equal(jax.grad(error)(rms), [1 / 3 / 1e-6, 0.0, 0.0])
 
 
-def test_the_saturation_term_leaves_out_failed_and_force_limited_cases(gains):
-    # at the stall force the law's demand grows as 1 / g3 (1e4 A here); counted, it would be the loss
+def test_the_saturation_term_leaves_out_failed_and_force_limited_cases_and_is_bounded_per_case(gains):
+    # near the stall pressure the law's demand grows as 1 / g3 (1e4 A here): counted as is, it would be the loss
     loss = ej.TuneLoss(saturation=10.0)
-    status = jnp.array([0, 0, int(ej.Status.FORCE_LIMITED), int(ej.Status.DIVERGED)], jnp.int32)
+    status = jnp.array([0, 0, 0, int(ej.Status.FORCE_LIMITED), int(ej.Status.DIVERGED)], jnp.int32)
 
     def saturation(excess):
-        m = ej.CaseMetrics(*(jnp.zeros(4) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)
+        m = ej.CaseMetrics(*(jnp.zeros(5) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)
         return loss.terms(m._replace(u_excess=excess), gains, gains, 0.03)["saturation"]
 
-    excess = jnp.array([0.003, 0.0, 1e4, 1e4])
-    assert float(saturation(excess)) == pytest.approx(10.0 * 0.003 / 4 / 0.03)
-    np.testing.assert_allclose(jax.grad(saturation)(excess), [10.0 / 4 / 0.03, 10.0 / 4 / 0.03, 0.0, 0.0])
-
+    excess = jnp.array([0.003, 0.0, 1e4, 1e4, 1e4])
+    x = np.array([0.1, 0.0, 1e4 / 0.03])
+    assert float(saturation(excess)) == pytest.approx(10.0 * np.sum(x / (1 + x)) / 5)
+    assert float(saturation(excess)) < 10.0 * 2 / 5     # each case counts at most 1
+    slope = 10.0 / 5 / 0.03 / (1 + x) ** 2               # d/du_excess of x / (1 + x)
+    np.testing.assert_allclose(jax.grad(saturation)(excess), [*slope, 0.0, 0.0], rtol=1e-9)  # (1+x-x): cancellation at x = 3e5
 
 def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(gains):
     # the evaluation's tolerances and _tune_step's decision alone, on a stub gradient that reports one

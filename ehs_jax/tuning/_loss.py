@@ -33,11 +33,14 @@ class TuneLoss(NamedTuple):
       reduction R: "mean", "cvar" (mean of the worst 1 - alpha fraction of
         cases) or "max" over the batch of rms_e after t_settle;
       effort * mean(rms_u / u_limit);
-      saturation * mean(u_excess / u_limit), u_excess the RMS of
-        max(|u_cmd| - u_limit, 0), u_cmd the law's current before any clip
-        (zero while the demand stays in range; under a clip it is what
-        steers a trial off the rail), and 0 for a failed or force-limited
-        case;
+      saturation * mean(x / (1 + x)), x = u_excess / u_limit, u_excess the
+        RMS of max(|u_cmd| - u_limit, 0), u_cmd the law's current before any
+        clip (zero while the demand stays in range; under a clip it is what
+        steers a trial off the rail), and x = 0 for a failed or
+        force-limited case; x / (1 + x) ~ x near the limit and at most 1 per
+        case: approaching the stall pressure the law's demand grows as 1 / g3
+        (~1e4 A RMS, on cases short of the force limit too), a value that
+        would otherwise be the whole loss;
       bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
         ultimate bound on V4, tightened along with the measured error (ARC only);
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
@@ -56,8 +59,7 @@ class TuneLoss(NamedTuple):
     gains (it is orders of magnitude larger than the other cases' and would
     set the step alone); the pressure term keeps the force headroom.  Neither
     kind of case enters the saturation term: a failed run's demand is that of
-    its blow-up, and at the stall force the law's demand grows as 1 / g3
-    without bound (~1e4 A RMS), a value that would be the whole loss.
+    its blow-up, and a force-limited one's that of the stall.
     The optimizer descends log(loss), so its gradients are scale-free.
     """
 
@@ -110,7 +112,8 @@ class TuneLoss(NamedTuple):
         if self.effort:
             out["effort"] = self.effort * jnp.mean(m.rms_u) / u_limit
         if self.saturation:
-            out["saturation"] = self.saturation * jnp.mean(jnp.where(informative, m.u_excess, 0.0)) / u_limit
+            x = jnp.where(informative, m.u_excess, 0.0) / u_limit
+            out["saturation"] = self.saturation * jnp.mean(x / (1.0 + x))
         if self.peak:
             out["peak"] = self.peak * jnp.max(jnp.maximum(m.max_u - u_limit, 0.0)) / u_limit
         if self.pressure:
