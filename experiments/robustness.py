@@ -311,7 +311,10 @@ def main(argv=None) -> dict:
                      "spreads": ej.CylinderSpreads()._asdict()},
         "worst_case_search": {"starts": starts, "iterations": iters, "scenarios": args.search_scenarios,
                               "optimizer": "optax.adam(0.05)",
-                              "groups": _search_groups(args.controllers), "same_starts_for_all": True,
+                              # the family shares one search only at the shared default gains
+                              "groups": {g: _search_groups(args.controllers, shared_gains=g == "default")
+                                         for g in gain_sets},
+                              "same_starts_for_all": True,
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
         "devices": jax.device_count(), "processes": jax.process_count(), "machine": platform.machine(), "jax": jax.__version__,
