@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path", "params_to_dict", "git_commit"]
+__all__ = ["write_json_atomic", "save_figure_atomic", "atomic_path", "params_to_dict", "git_commit", "cpu_model"]
 
 
 def _plain_file_mode() -> int:
@@ -71,3 +71,19 @@ def git_commit(cwd: Path | None = None) -> str:
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name, for a result's machine stamp ("unknown" where ``cpuinfo`` does not say).
+
+    A run in a chaotic regime (the realistic loop at railing gains) reproduces bit for bit on one
+    CPU, not across vector instruction sets, so results carry the model beside the architecture.
+    """
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return "unknown"

@@ -70,7 +70,7 @@ import numpy as np  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import atomic_path, git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import atomic_path, cpu_model, git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
 from robustness import paired_comparisons  # noqa: E402  (one definition for both studies)
 
 CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
@@ -293,7 +293,7 @@ def main(argv=None) -> dict:
                          "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
                          "u_limit": ej.VALVE_CURRENT_LIMIT, "scenarios": {s: SCENARIOS[s]._asdict()
                                                                           for s in args.scenarios},
-                         "commit": git_commit(), "machine": platform.machine(), "devices": jax.device_count(),
+                         "commit": git_commit(), "machine": platform.machine(), "cpu": cpu_model(), "devices": jax.device_count(),
                          "jax": jax.__version__},
               "tuning": {}, "heldout": {}, "paired": {}, "wall_s": {}}
     tuned, cases_out = {}, {}

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_jax.io import atomic_path, git_commit, write_json_atomic
+from ehs_jax.io import atomic_path, cpu_model, git_commit, write_json_atomic
 
 
 def test_json_is_written_whole_with_a_plain_files_permissions(tmp_path):
@@ -43,3 +43,13 @@ def test_results_are_stamped_with_the_checkout_they_were_made_at(tmp_path):
                           check=True).stdout.strip()
     assert git_commit() == head == git_commit(root) and len(head) >= 7
     assert git_commit(tmp_path) == "unknown"  # not a checkout
+
+
+def test_the_cpu_stamp_is_the_first_model_name_of_cpuinfo(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU 9000 @ 3 GHz\n\n"
+                    "processor\t: 1\nmodel name\t: Other\n")
+    assert cpu_model(info) == "Test CPU 9000 @ 3 GHz"
+    info.write_text("processor\t: 0\nmodel name\t:\n")    # empty: no model
+    assert cpu_model(info) == "unknown"
+    assert cpu_model(tmp_path / "absent") == "unknown"
