@@ -76,8 +76,8 @@ def git_commit(cwd: Path | None = None) -> str:
 def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     """The CPU's model name, for a result's machine stamp ("unknown" where ``cpuinfo`` does not say).
 
-    A run in a chaotic regime (the realistic loop at railing gains) reproduces bit for bit on one
-    CPU, not across vector instruction sets, so results carry the model beside the architecture.
+    A run in a chaotic regime (the realistic loop at railing gains) is reproducible bit for bit on
+    one machine, not necessarily on another CPU, so results carry the model beside the architecture.
     """
     try:
         for line in cpuinfo.read_text().splitlines():

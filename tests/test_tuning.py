@@ -202,7 +202,8 @@ def test_the_saturation_term_leaves_out_failed_and_force_limited_cases_and_is_bo
     assert float(saturation(excess)) == pytest.approx(10.0 * np.sum(x / (1 + x)) / 5)
     assert float(saturation(excess)) < 10.0 * 2 / 5     # each case counts at most 1
     slope = 10.0 / 5 / 0.03 / (1 + x) ** 2               # d/du_excess of x / (1 + x)
-    np.testing.assert_allclose(jax.grad(saturation)(excess), [*slope, 0.0, 0.0], rtol=1e-9)  # (1+x-x): cancellation at x = 3e5
+    np.testing.assert_allclose(jax.grad(saturation)(excess), [*slope, 0.0, 0.0], rtol=1e-9)  # the two forms round apart at x = 3e5
+
 
 def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(gains):
     # the evaluation's tolerances and _tune_step's decision alone, on a stub gradient that reports one

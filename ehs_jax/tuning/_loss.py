@@ -39,8 +39,8 @@ class TuneLoss(NamedTuple):
         steers a trial off the rail), and x = 0 for a failed or
         force-limited case; x / (1 + x) ~ x near the limit and at most 1 per
         case: approaching the stall pressure the law's demand grows as 1 / g3
-        (~1e4 A RMS, on cases short of the force limit too), a value that
-        would otherwise be the whole loss;
+        without bound, on cases short of the force limit too, and would
+        otherwise be the whole loss;
       bound * log(eps_V / lambda_V relative to the initial gains): Theorem 1's
         ultimate bound on V4, tightened along with the measured error (ARC only);
       peak * max over the batch of max(max|u| - u_limit, 0) / u_limit: the
