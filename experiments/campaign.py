@@ -18,9 +18,12 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
    failures as the start (``allow_diverged="start"``); otherwise none.
    Under the realistic loop's clip the loss counts the current the law
    demands beyond 30 mA (``u_excess``: the clipped current has no
-   derivative past the rail), and a training trial whose batch rails longer
-   than the start did on validation is refused (``tune``'s
-   ``max_saturation``).  The space is the controller's default one
+   derivative past the rail), and a training trial is accepted only if it
+   lowers the loss on its own batch against the point before it
+   (``tune``'s ``monotone``): the sampled, clipped loop's loss is not smooth
+   in the gains, and a batch's gradient need not point downhill even on
+   that batch.  The time at the rail is judged on validation alone, against
+   the start's on the same cases.  The space is the controller's default one
    (``ej.gain_space``): the gains a variant never reads stay out of it.  In
    the matched loop the ARC family starts from the design notes' gains with
    the initialization filter's pole at --filter-pole, PID from
@@ -126,8 +129,10 @@ def _tune(controller, start, scenario, validation, args, key):
                   # (None: ej.counted_current's scenario clip)
                   u_limit=None if clipped else args.u_margin * ej.VALVE_CURRENT_LIMIT,
                   max_diverged=args.cases // 4 if fails_at_start else 0, screen=screen,
-                  # under a clip a trial that rails longer than the start did is refused outright
-                  max_saturation=rail_at_start if clipped else 1.0,
+                  # the sampled, clipped loop's loss is not smooth in the gains over the horizon: a step
+                  # must lower the loss on its own batch (the time at the rail is judged on validation,
+                  # against the start on the same cases)
+                  monotone=clipped,
                   loss=ej.TuneLoss(peak=args.peak), progress=True)
     kw = dict(allow_diverged=allowed, max_saturation=rail_at_start, scenario=scenario,
               t_final=args.heldout_t_final, progress=True)

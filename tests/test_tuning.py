@@ -114,6 +114,11 @@ def test_tune_reduces_the_loss_and_never_returns_nan_gains():
     assert res.gradient == "forward" and np.all(np.isfinite(res.grad_norm))  # "auto" at 2 cases
     flat = ravel_pytree(ej.gains_to_dict(res.gains))[0]
     assert np.all(np.isfinite(flat))
+    # monotone: the same descent on the fixed batch, each step checked against the point before it there
+    careful = ej.tune(jax.random.key(7), "arc", n_steps=4, learning_rate=0.05, monotone=True,
+                      sampler=lambda key, n: fixed, **TUNE)
+    np.testing.assert_allclose(careful.loss, res.loss, rtol=1e-12)
+    np.testing.assert_allclose(careful.terms["incumbent"][1:], res.loss[:-1], rtol=1e-9)
     # a huge step walks into the stiff region: rejected, backtracked, and the gains stay finite
     wild = ej.tune(jax.random.key(7), "arc", n_steps=4, learning_rate=4.0, **TUNE)
     assert wild.n_rejected >= 1 and wild.n_rejected == int(np.sum(np.isnan(wild.loss)))
@@ -228,6 +233,41 @@ def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(g
         ej.tune(jax.random.key(0), "arc", max_saturation=-0.1, **TUNE)
     # Adam/SGD see the gradient of log(loss): 2 / 2
     np.testing.assert_allclose(tolerant.update, -0.1 * np.ones(2))
+
+
+def test_a_monotone_step_must_not_raise_the_loss_on_its_own_batch(gains):
+    # _tune_step with monotone evaluation on stubs: the loss is 1 + sum(point) on every batch, and the
+    # incumbent's primal pass (counted) reports n_failed diverged cases
+    space = ej.gain_space("arc", params=("kp", "k2"))
+    flat, unravel = ravel_pytree(space.encode(gains))
+    opt = optax.sgd(0.1)
+    calls = []
+
+    def program(n_failed):
+        def run(point, cases):
+            value = 1.0 + jnp.sum(point)
+            if n_failed is not None:
+                calls.append(np.asarray(point))
+            return value, (None if n_failed is not None else jnp.ones(2)), ({"total": value}, n_failed or 0, 0.0)
+        return run
+
+    def step(direction, incumbent_failed=0):
+        evaluate = _train._evaluator(program(None), None, lambda key, n: jnp.zeros(n), jax.random.key(0), 2, 0,
+                                     flat, 0.03, 1.0, (program(incumbent_failed), None))
+        state = _train._State(0, flat, opt.init(flat), direction * jnp.ones(2), 1.0, 0,
+                              {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
+        return _train._tune_step(state, evaluate, opt, space, unravel, 6)
+
+    downhill, uphill, unmoved = step(-0.01), step(0.01), step(0.0)
+    incumbent = 1.0 + float(np.sum(flat))
+    assert downhill.log["accepted"] == [True] and downhill.log["terms"]["incumbent"] == [pytest.approx(incumbent)]
+    assert uphill.log["accepted"] == [False] and uphill.scale == 0.5 and np.array_equal(uphill.p, flat)
+    assert unmoved.log["accepted"] == [True]
+    assert len(calls) == 2 and all(np.array_equal(c, flat) for c in calls)  # the incumbent, only for a move
+    # an incumbent that breaks the batch's tolerance on the same batch loses to a trial that holds it
+    assert step(0.01, incumbent_failed=1).log["accepted"] == [True]
+    with pytest.raises(ValueError, match="monotone"):
+        ej.tune(jax.random.key(0), "arc", monotone="yes", **TUNE)
 
 
 def test_peak_screen_term_and_options(gains):

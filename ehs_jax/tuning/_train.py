@@ -81,35 +81,54 @@ class _State(NamedTuple):
 
 
 def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_diverged: int, start,
-               u_limit: float, max_saturation: float = 1.0):
-    """evaluate(trial, step) -> (loss, d loss / d trial, terms, failures and time at the rail within tolerance?).
+               u_limit: float, max_saturation: float = 1.0, primal_parts=None):
+    """evaluate(trial, step, incumbent) -> (loss, d loss / d trial, terms, trial accepted by the tolerances?).
 
     The step's batch is ``sampler(fold_in(key, step), batch_size)``; a
     :class:`PeakScreen` (screen_parts = (screen, run, value_and_grad)) adds
     its term on the top_k of ``sampler(fold_in(fold_in(key, step), 1), cases)``
     and tolerates as many DIVERGED screened cases as ``start`` (the starting
     point) has on the same pool, or the batch's tolerated fraction if more.
+    With primal_parts (the primal passes of value_and_grad and of the
+    screen's), a trial other than the incumbent (the accepted point) must
+    also do no worse than the incumbent on the same batch and pool: the
+    terms then hold "incumbent", the incumbent's loss there.
     """
     if screen_parts is not None:  # every program places its cases on its devices
-        screen, screen_run, screen_grad = screen_parts
+        screen, screen_run, _ = screen_parts
         allowed = (max_diverged * screen.cases) // batch_size  # the batch's tolerated fraction
 
-    def evaluate(trial, step):
-        k = jax.random.fold_in(key, step)
-        value, grad, (terms, n_diverged, max_sat) = fetch(value_and_grad(trial, sampler(k, batch_size)))
+    def total(program, screen_program, flat, k):
+        value, grad, (terms, n_diverged, max_sat) = fetch(program(flat, sampler(k, batch_size)))
         terms, ok = dict(terms), int(n_diverged) <= max_diverged and float(max_sat) <= max_saturation
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
         pool = sampler(jax.random.fold_in(k, 1), screen.cases)
-        m = fetch(screen_run(trial, pool))
+        m = fetch(screen_run(flat, pool))
         diverged = np.asarray(m.failed)
         # a pool of ~1000 plants reaches the corner of Omega_theta (heavy load, large |d_n|) where the
         # starting gains themselves diverge on a few: tuning may not add to those
         n_start = int(np.sum(fetch(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
-        peak, peak_grad, _ = fetch(screen_grad(trial, pool.take(top)))
+        peak, peak_grad, _ = fetch(screen_program(flat, pool.take(top)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
-        return value + peak, grad + peak_grad, terms, ok and int(np.sum(diverged)) <= max(allowed, n_start)
+        return (value + peak, None if grad is None else grad + peak_grad, terms,
+                ok and int(np.sum(diverged)) <= max(allowed, n_start))
+
+    screen_grad = None if screen_parts is None else screen_parts[2]
+
+    def evaluate(trial, step, incumbent=None):
+        k = jax.random.fold_in(key, step)
+        value, grad, terms, ok = total(value_and_grad, screen_grad, trial, k)
+        if primal_parts is None:
+            return value, grad, terms, ok
+        terms["incumbent"] = value
+        if ok and np.isfinite(value) and incumbent is not None and not np.array_equal(trial, incumbent):
+            reference, _, _, reference_ok = total(*primal_parts, incumbent, k)
+            terms["incumbent"] = reference
+            # an incumbent that breaks a tolerance on this batch (or has no finite loss) loses to any trial that holds
+            ok = not (reference_ok and np.isfinite(reference)) or value <= reference
+        return value, grad, terms, ok
 
     return evaluate
 
@@ -159,7 +178,8 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
          optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
-         max_backtracks: int = 6, max_diverged: int = 0, max_saturation: float = 1.0, t_final: float | None = None, solver=DEFAULT_SOLVER,
+         max_backtracks: int = 6, max_diverged: int = 0, max_saturation: float = 1.0, monotone: bool = False,
+         t_final: float | None = None, solver=DEFAULT_SOLVER,
          rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
          max_steps: int = DEFAULT_MAX_STEPS, t_settle: float | None = None, u_limit: float | None = None, devices=None,
          checkpoint_path=None, checkpoint_every: int = 5, resume: bool = False,
@@ -209,6 +229,14 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
         clipped current has no gradient past the rail, so the loss cannot
         steer a railing trial back; this refuses it, as validation does
         (:func:`select_validated`'s ``max_saturation``).
+      monotone: a trial is accepted only if its loss on the step's batch
+        (and screen pool) is no larger than the accepted point's on the same
+        cases, one primal pass of the accepted point per step (default
+        False).  Where the loss is not smooth in the gains over the horizon
+        (a sampled, clipped loop near its rail) one batch's gradient need
+        not point downhill even on that batch; this keeps every accepted
+        step a descent on the cases it was taken on.  The log's terms then
+        hold "incumbent", the accepted point's loss on each step's batch.
       devices: the batch is sharded over these (default those of
         ``jax.devices()`` that divide batch_size: every process's, across processes).
         Across processes every process holds the same gains after every step,
@@ -227,6 +255,8 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
         raise ValueError(f"max_diverged must be an int >= 0, got {max_diverged!r}")
     if not 0 <= max_saturation <= 1:
         raise ValueError(f"max_saturation must be a fraction of the run in [0, 1], got {max_saturation!r}")
+    if not isinstance(monotone, bool):
+        raise ValueError(f"monotone must be True or False, got {monotone!r}")
     setup = default_setup() if setup is None else setup
     u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space
@@ -255,13 +285,17 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
+    primal_parts = None
+    if monotone:  # the same programs without their gradient
+        primal_parts = (value_and_grad._replace(mode="primal"),
+                        None if screen is None else screen_parts[2]._replace(mode="primal"))
     evaluate = _evaluator(value_and_grad, screen_parts, sampler, key, batch_size, max_diverged, flat0,
-                          u_limit, max_saturation)
+                          u_limit, max_saturation, primal_parts)
 
     # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa
     config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, value_and_grad.mode, key,
                      t_final, numerics, scenario, base)
-    config.update(max_diverged=max_diverged, max_saturation=max_saturation, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
+    config.update(max_diverged=max_diverged, max_saturation=max_saturation, monotone=monotone, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
                   u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
     if screen is not None:
         config["screen_gradient"] = screen_parts[2].mode
@@ -306,11 +340,11 @@ def _project_flat(flat, space: GainSpace, unravel):
 def _tune_step(state: _State, evaluate, opt, space, unravel, max_backtracks) -> _State:
     """Evaluate one trial point on the step's batch; accept it and take the next update, or backtrack.
 
-    evaluate(trial, step) -> (loss, d loss / d trial, terms, divergence
-    tolerated?) (:func:`_evaluator`); the optimizer descends log(loss).
+    evaluate(trial, step, incumbent) -> (loss, d loss / d trial, terms,
+    accepted by the tolerances?) (:func:`_evaluator`); the optimizer descends log(loss).
     """
     trial = _project_flat(state.p + state.scale * state.update, space, unravel)
-    total, total_grad, terms, tolerated = evaluate(trial, state.step)
+    total, total_grad, terms, tolerated = evaluate(trial, state.step, state.p)
     with np.errstate(divide="ignore", invalid="ignore"):
         value, grad = np.log(total), np.asarray(total_grad) / total  # the gradient of log(loss): scale-free
     ok = bool(np.isfinite(value)) and bool(np.all(np.isfinite(grad))) and bool(tolerated)
