@@ -87,3 +87,18 @@ def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     except OSError:
         pass
     return "unknown"
+
+
+def run_stamp(cwd: Path | None = None) -> dict:
+    """Where and with what a result was made: {commit, machine, cpu, devices, processes, jax}.
+
+    commit: :func:`git_commit` of ``cwd``; machine: the architecture; cpu: :func:`cpu_model`;
+    devices and processes: JAX's (every process's devices).  Call it after JAX's devices are set.
+    """
+    import platform
+
+    import jax
+
+    return {"commit": git_commit(cwd), "machine": platform.machine(), "cpu": cpu_model(),
+            "devices": jax.device_count(), "processes": jax.process_count(), "jax": jax.__version__}
+

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -73,7 +72,7 @@ import numpy as np  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import atomic_path, cpu_model, git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import atomic_path, run_stamp, save_figure_atomic, write_json_atomic  # noqa: E402
 from robustness import paired_comparisons  # noqa: E402  (one definition for both studies)
 
 CONTROLLERS = ("arc", "drc", "ac", "arc-practical", "pid")
@@ -298,8 +297,7 @@ def main(argv=None) -> dict:
                          "engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL, "atol": ej.DEFAULT_ATOL},
                          "u_limit": ej.VALVE_CURRENT_LIMIT, "scenarios": {s: SCENARIOS[s]._asdict()
                                                                           for s in args.scenarios},
-                         "commit": git_commit(), "machine": platform.machine(), "cpu": cpu_model(), "devices": jax.device_count(),
-                         "jax": jax.__version__},
+                         **run_stamp()},
               "tuning": {}, "heldout": {}, "paired": {}, "wall_s": {}}
     tuned, cases_out = {}, {}
     for s in args.scenarios:  # part 1: tune every controller in every loop

@@ -23,7 +23,6 @@ OUT/convergence.json and OUT/convergence.png (error against wall time).
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
@@ -39,7 +38,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import git_commit, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import run_stamp, save_figure_atomic, write_json_atomic  # noqa: E402
 
 ENGINES = {
     **{f"rk4 dt={dt:g}": dict(solver="rk4", dt=dt, stages="unrolled") for dt in (2e-5, 1e-5, 5e-6)},
@@ -123,8 +122,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     reference = dict(solver="dopri8", rtol=args.ref_rtol, atol=args.ref_rtol, max_steps=2_000_000)
     report = {"config": {"cases": args.cases, "t_final": args.t_final, "reference": reference,
-                         "repeats": args.repeats, "devices": N_DEVICES, "machine": platform.machine(),
-                         "jax": jax.__version__, "commit": git_commit(),
+                         "repeats": args.repeats, **run_stamp(),
                          "default_engine": {"solver": ej.DEFAULT_SOLVER, "rtol": ej.DEFAULT_RTOL,
                                             "atol": ej.DEFAULT_ATOL}},
               "benchmarks": {}}

@@ -19,7 +19,6 @@ counted current (``sat_frac``).  Writes OUT/loss_smoothness.json.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ ej.enable_x64()
 ej.use_compilation_cache()
 
 import jax  # noqa: E402
-from ehs_jax.io import cpu_model, git_commit, write_json_atomic  # noqa: E402
+from ehs_jax.io import run_stamp, write_json_atomic  # noqa: E402
 
 SCENARIOS = {"matched": ej.MATCHED, "realistic": ej.REALISTIC}
 STEPS = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
@@ -76,8 +75,7 @@ def main(argv=None) -> dict:
     k_train, _ = jax.random.split(jax.random.key(args.seed))  # the campaign's training stream
     cases = ej.tuning_cases(jax.random.fold_in(k_train, 0), args.cases)
     report = {"config": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                         "steps": list(STEPS), "commit": git_commit(), "machine": platform.machine(),
-                         "cpu": cpu_model(), "jax": jax.__version__},
+                         "steps": list(STEPS), **run_stamp()},
               "scenarios": {}}
     for s in args.scenarios:
         report["scenarios"][s] = case_table(SCENARIOS[s], gains, cases, t_final=args.t_final,

@@ -30,7 +30,6 @@ force limit is counted apart, not re-run.  Writes OUT/robustness.json and OUT/*.
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -48,7 +47,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import cpu_model, params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import params_to_dict, run_stamp, save_figure_atomic, write_json_atomic  # noqa: E402
 
 CONTROLLERS = ("arc", "drc", "ac", "nominal", "pid")
 """The controllers studied at default gains (default --controllers)."""
@@ -317,7 +316,7 @@ def main(argv=None) -> dict:
                               "same_starts_for_all": True,
                               "gradient": "forward mode, 6 tangents",
                               "random_baseline": "same number of simulations, uniform over the same box"},
-        "devices": jax.device_count(), "processes": jax.process_count(), "machine": platform.machine(), "cpu": cpu_model(), "jax": jax.__version__,
+        **run_stamp(),
         "units": {"rms_e": "m", "max_e": "m", "final_e": "m", "max_u": "A", "sat_frac": "1", "max_V4_ratio": "1",
                   "max_pressure": "1 (|P_L| / stall pressure)", "force_limit_frac": "1 (of the time)"},
         "percentiles": "over the cases that did not diverge; the diverged counted separately",

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import platform
 import time
 from pathlib import Path
 
@@ -40,7 +39,7 @@ import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from ehs_jax.io import git_commit, params_to_dict, save_figure_atomic, write_json_atomic  # noqa: E402
+from ehs_jax.io import params_to_dict, run_stamp, save_figure_atomic, write_json_atomic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -145,7 +144,7 @@ def main(argv=None) -> dict:
     freq = _frequencies(ej.PlantParams())
     loop = _closed_loop(setup)
     force = _force_limit(setup, args.cases, jax.random.key(args.seed))
-    report = {"commit": git_commit(ROOT), "machine": platform.machine(), "devices": N_DEVICES, "jax": jax.__version__,
+    report = {**run_stamp(ROOT),
               "natural_frequency": freq, "closed_loop_departure": loop, "force_limit": force,
               "cylinder_defaults": params_to_dict(ej.CylinderParams()),
               "wall_s": time.perf_counter() - start}

@@ -6,10 +6,11 @@ import stat
 import subprocess
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
-from ehs_jax.io import atomic_path, cpu_model, git_commit, write_json_atomic
+from ehs_jax.io import atomic_path, cpu_model, git_commit, run_stamp, write_json_atomic
 
 
 def test_json_is_written_whole_with_a_plain_files_permissions(tmp_path):
@@ -43,6 +44,9 @@ def test_results_are_stamped_with_the_checkout_they_were_made_at(tmp_path):
                           check=True).stdout.strip()
     assert git_commit() == head == git_commit(root) and len(head) >= 7
     assert git_commit(tmp_path) == "unknown"  # not a checkout
+    stamp = run_stamp()
+    assert stamp["commit"] == head and stamp["cpu"] == cpu_model() and stamp["jax"] == jax.__version__
+    assert stamp["devices"] == jax.device_count() >= 1 and stamp["processes"] == jax.process_count() == 1
 
 
 def test_the_cpu_stamp_is_the_first_model_name_of_cpuinfo(tmp_path):
