@@ -143,6 +143,17 @@ def test_sampled_data_control_integrates_the_plant_adaptively_between_instants()
     assert int(adaptive.metrics.n_steps) > 0 and int(fixed.metrics.n_steps) == 1000
 
 
+def test_sampled_data_late_window_does_not_depend_on_how_its_start_rounds():
+    # t_settle on the control grid (60 instants of 2e-4 s), and moved off it by less and by more than
+    # round-off: the late window [t_settle, T] must hold the same integrand.  Tsit5's end stages carry
+    # weight, so an indicator evaluated at t0 + Ts would count or drop the last step of the interval
+    # before t_settle as k * Ts rounds (a change of ~1e-4 in rms_e here, where e is large at t_settle)
+    grid = 60 * 2e-4
+    rms = {d: float(_sim(control_dt=2e-4, t_settle=grid + d, save_every=5).metrics.rms_e)
+           for d in (0.0, -1e-15, 1e-15, -1e-10, 1e-10)}
+    np.testing.assert_allclose(list(rms.values()), rms[0.0], rtol=1e-7)
+
+
 def test_fixed_step_rk4_reproduces_the_first_versions_committed_comparison():
     # results/compare/compare.json of the first version (RK4 at 2e-5 s, Coulomb friction, metrics
     # from every 50th step), kept as tests/data/compare_rk4_v1.json

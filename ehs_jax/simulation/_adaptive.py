@@ -10,8 +10,10 @@ Metrics are exact, not sampled:
 * RMS-type metrics are quadrature states integrated with the loop by the
   same Runge-Kutta weights (left out of the error norm: their accuracy
   follows from the state's).  t_settle is a jump time of the step-size
-  controller, so no step straddles it and the late-time indicator is
-  constant on every step.
+  controller (under sampled-data control, in local time, of the interval
+  it falls in: a t_settle on the control grid is an interval boundary), so
+  no step straddles it and the late-time indicator is constant on every
+  step.
 * Maxima are taken over the accepted steps' end points, by a wrapper solver
   (:class:`~ehs_jax.simulation._monitored.Monitored`) whose state carries them: diffrax keeps a solver's
   state only from accepted steps.  The current and V4 at a step's end come
@@ -102,10 +104,23 @@ def _norm(n: int):
     return norm
 
 
-def _controller(num, loop, atol: Array, n: int):
+def _controller(num, loop, atol: Array, n: int, opens=None):
+    """The step-size controller; ``opens`` (default t_settle) the time the late window opens at, a jump time."""
     pid = dfx.PIDController(rtol=num.rtol, atol=atol, pcoeff=num.pcoeff, icoeff=num.icoeff, norm=_norm(n))
-    # t_settle a jump time: no step straddles it, so the late-time indicator is constant on each step
-    return dfx.ClipStepSizeController(pid, jump_ts=jnp.reshape(loop.traced.t_settle, (1,)))
+    # a jump time: no step straddles it, so the late-time indicator is constant on each step
+    opens = loop.traced.t_settle if opens is None else opens
+    return dfx.ClipStepSizeController(pid, jump_ts=jnp.reshape(opens, (1,)))
+
+
+def _opens_in_interval(t_settle, t0, Ts: float):
+    """The local time in [0, Ts] at which the late window [t_settle, t_final] opens in the interval [t0, t0 + Ts].
+
+    0 where it opened by t0, Ts where it opens at the interval's end or later.  Within 1e-9 Ts of an end
+    it snaps to it: a t_settle on the control grid is an interval boundary, whatever k * Ts rounds to.
+    """
+    opens = t_settle - t0
+    snap = 1e-9 * Ts
+    return jnp.where(opens <= snap, 0.0, jnp.where(opens >= Ts - snap, Ts, opens))
 
 
 def _status(sol, maxima: _Maxima) -> Array:
@@ -235,12 +250,18 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         # the interval is solved on local time s = t - t0 in [0, Ts]: with static limits
         # diffrax checks them at trace time, so the program has no host callback and
         # JAX's persistent cache (use_compilation_cache) can store it
+        opens = _opens_in_interval(traced.t_settle, t0, Ts)
+        # the late window in local time; none of it where it opens at the interval's end (the end
+        # stages of Tsit5 and Dopri carry weight, so a t0 + Ts that rounds past t_settle would count
+        # the last step's integrand)
+        in_window = opens < Ts
+
         def vf(s, y, args):
             t = t0 + s
             x = y[:nx]
             physical = loop.to_physical(x)
             e = physical[0] - loop.ref(t)[0]
-            late = (t >= traced.t_settle).astype(dtype)
+            late = ((s >= opens) & in_window).astype(dtype)
             return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late * e ** 2,
                                                                          at_force_limit(loop, physical)])])
 
@@ -249,12 +270,12 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
             values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
-            return values, _Maxima(t >= traced.t_settle, on, on, on)
+            return values, _Maxima(s >= opens, on, on, on)
 
         return dfx.diffeqsolve(dfx.ODETerm(vf), Monitored(solver, monitor), 0.0, Ts, dt0,
                                jnp.concatenate([x0, jnp.zeros(2, dtype)]),
                                saveat=dfx.SaveAt(t1=True, solver_state=True),
-                               stepsize_controller=_controller(num, loop, atol, nx), adjoint=adjoint,
+                               stepsize_controller=_controller(num, loop, atol, nx, opens), adjoint=adjoint,
                                max_steps=budget, throw=False)
 
     def instant(c: _Carry, k):
