@@ -101,4 +101,3 @@ def run_stamp(cwd: Path | None = None) -> dict:
 
     return {"commit": git_commit(cwd), "machine": platform.machine(), "cpu": cpu_model(),
             "devices": jax.device_count(), "processes": jax.process_count(), "jax": jax.__version__}
-
