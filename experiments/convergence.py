@@ -30,7 +30,7 @@ import numpy as np
 
 import ehs_jax as ej
 
-N_DEVICES = ej.use_host_devices()
+ej.use_host_devices()  # before JAX starts: one device per core
 ej.enable_x64()
 
 import jax  # noqa: E402

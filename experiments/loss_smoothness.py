@@ -45,9 +45,8 @@ STEPS = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 def case_table(scenario: ej.Scenario, gains, cases: ej.Cases, *, t_final: float, controller: str) -> list[dict]:
     """One row per case: loss [um], |g|, finite-difference slopes along -g/|g| [um per unit step], sat_frac."""
     n = ej.case_count(cases)
-    one = lambda i: jax.tree_util.tree_map(lambda a: a[i:i + 1], cases)  # noqa: E731
     u_limit = None if scenario.u_max is not None else ej.VALVE_CURRENT_LIMIT
-    forward = ej.loss_program(one(0), controller, "forward", gains=gains, scenario=scenario,
+    forward = ej.loss_program(cases.take(slice(0, 1)), controller, "forward", gains=gains, scenario=scenario,
                               loss=ej.TuneLoss(peak=100.0), t_final=t_final, u_limit=u_limit,
                               devices=jax.devices()[:1])
     primal = forward._replace(mode="primal")
@@ -55,10 +54,11 @@ def case_table(scenario: ej.Scenario, gains, cases: ej.Cases, *, t_final: float,
     sat = np.asarray(jax.device_get(primal.metrics(p0, cases)).sat_frac)
     rows = []
     for i in range(n):
-        value, grad, _ = jax.device_get(forward(p0, one(i)))
+        case = cases.take(slice(i, i + 1))
+        value, grad, _ = jax.device_get(forward(p0, case))
         norm = float(np.linalg.norm(grad))
         direction = -np.asarray(grad) / norm if norm > 0 else np.zeros_like(np.asarray(grad))
-        slopes = [(float(primal(p0 + h * direction, one(i))[0]) - float(value)) / h for h in STEPS]
+        slopes = [(float(primal(p0 + h * direction, case)[0]) - float(value)) / h for h in STEPS]
         rows.append({"case": i, "loss_um": float(value), "grad_norm": norm, "slope_along_minus_g": slopes,
                      "sat_frac": float(sat[i])})
         print(f"{scenario.name:<9} case {i}: loss {value:9.4g} um  |g| {norm:9.3g}  slopes "

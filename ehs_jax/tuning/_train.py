@@ -95,8 +95,10 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
     terms then hold "incumbent", the incumbent's loss there.
     """
     if screen_parts is not None:  # every program places its cases on its devices
-        screen, screen_run, _ = screen_parts
+        screen, screen_run, screen_grad = screen_parts
         allowed = (max_diverged * screen.cases) // batch_size  # the batch's tolerated fraction
+    else:
+        screen_grad = None
 
     def total(program, screen_program, flat, k):
         value, grad, (terms, n_diverged, max_sat) = fetch(program(flat, sampler(k, batch_size)))
@@ -114,8 +116,6 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
         return (value + peak, None if grad is None else grad + peak_grad, terms,
                 ok and int(np.sum(diverged)) <= max(allowed, n_start))
-
-    screen_grad = None if screen_parts is None else screen_parts[2]
 
     def evaluate(trial, step, incumbent=None):
         k = jax.random.fold_in(key, step)
