@@ -45,8 +45,9 @@ from .studies import (COMPARED_CONTROLLERS, CONTROLLER_COLORS, CONTROLLER_LABELS
                       counted_current, default_setup, paired_comparison, plot_envelopes, plot_metric_cdf, plot_theta_envelopes,
                       plot_V4_bound, prepare_batch, run_batch, sample_cases, summarize, worst_case_search)
 from .tuning import (GRADIENT_MODES, REVERSE_FROM_CASES, TUNING, GainSpace, LossProgram, PeakScreen, TuneLoss,
-                     TuneResult, Validation, back_off, gain_space, gains_from_dict, gains_to_dict, heldout_summary,
-                     load_gains, loss_program, save_gains, select_validated, tune, tuning_cases)
+                     SmoothedGradient, TuneResult, Validation, back_off, gain_space, gains_from_dict, gains_to_dict,
+                     heldout_summary, load_gains, loss_program, save_gains, select_validated, smoothing_directions, tune,
+                     tuning_cases)
 
 __version__ = "0.1.0"
 
@@ -79,7 +80,8 @@ __all__ = [
     "plot_metric_cdf", "plot_envelopes", "plot_theta_envelopes", "plot_V4_bound", "CONTROLLER_COLORS", "CONTROLLER_LABELS",
     # tuning
     "tune", "TuneResult", "TuneLoss", "PeakScreen", "GainSpace", "gain_space", "TUNING", "tuning_cases",
-    "LossProgram", "loss_program", "GRADIENT_MODES", "REVERSE_FROM_CASES", "Validation", "back_off",
+    "LossProgram", "loss_program", "GRADIENT_MODES", "REVERSE_FROM_CASES", "SmoothedGradient", "smoothing_directions",
+    "Validation", "back_off",
     "select_validated", "heldout_summary", "gains_to_dict", "gains_from_dict", "save_gains", "load_gains",
     # devices and processes
     "use_host_devices", "use_compilation_cache", "devices_dividing", "case_sharding", "per_device", "place",

@@ -122,7 +122,12 @@ def _tune(controller, start, scenario, validation, args, key):
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
                             weight=args.peak, pressure_limit=args.pressure_limit)
               if args.screen_cases else None)
+    # the realistic loop's own derivative is of no use where it rails (docs/results/campaign.md): there
+    # --realistic-gradient smoothed descends the loss averaged over gain changes of --sigma instead
+    gradient = (ej.SmoothedGradient(sigma=args.sigma, directions=args.directions)
+                if clipped and args.realistic_gradient == "smoothed" else "auto")
     res = ej.tune(key, controller, gains=start, scenario=scenario, n_steps=args.steps, batch_size=args.cases,
+                  gradient=gradient,
                   learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
                   # a clip holds the current at its rail: the loss counts the demand beyond the clip itself
                   # (None: ej.counted_current's scenario clip)
@@ -267,6 +272,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--heldout", type=int, default=128, help="held-out cases (the same for every controller)")
     ap.add_argument("--realistic-start", choices=("tuned", "default"), default="tuned",
                     help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
+    ap.add_argument("--realistic-gradient", choices=("auto", "smoothed"), default="auto",
+                    help="the realistic loop's gradient: the loop's own (auto) or ej.SmoothedGradient's estimate")
+    ap.add_argument("--sigma", type=float, default=0.03, help="SmoothedGradient's smoothing scale (tuning space)")
+    ap.add_argument("--directions", type=int, default=12, help="SmoothedGradient's antithetic pairs per step")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
     ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")

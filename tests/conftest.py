@@ -1,5 +1,6 @@
 """Shared fixtures.  float64 and strict dtype promotion are set here, explicitly."""
 
+import os
 from pathlib import Path
 
 import jax
@@ -10,6 +11,16 @@ import ehs_jax as ej
 
 ej.enable_x64()
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# One XLA compilation per program and machine: the test workers, the notebooks' kernels and the
+# subprocesses share JAX's persistent cache, where tests that build the same program load it.  The
+# environment carries it to the kernels and subprocesses; $EHS_JAX_CACHE picks another directory.
+_CACHE = ej.use_compilation_cache(os.environ.get("EHS_JAX_CACHE") or str(ROOT / ".pytest_cache" / "xla"),
+                                  min_compile_time_s=0.5)
+os.environ.update(EHS_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
 
 
 @pytest.fixture(scope="session")
@@ -30,9 +41,6 @@ def bounds():
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261212)
-
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")

@@ -244,7 +244,7 @@ def test_a_monotone_step_must_not_raise_the_loss_on_its_own_batch(gains):
     calls = []
 
     def program(n_failed):
-        def run(point, cases):
+        def run(point, cases, key):
             value = 1.0 + jnp.sum(point)
             if n_failed is not None:
                 calls.append(np.asarray(point))
@@ -304,8 +304,8 @@ def test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_diver
             status = jnp.where(jnp.asarray(diverged), int(ej.Status.DIVERGED), 0).astype(jnp.int32)
             return ej.CaseMetrics(*(jnp.zeros(4) for _ in range(len(ej.CaseMetrics._fields) - 1)), status=status)._replace(max_u=max_u)
 
-        screen_grad = lambda flat, top: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
-        main = lambda flat, cases: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0, 0.0))  # noqa: E731
+        screen_grad = lambda flat, top, key: (jnp.sum(top), jnp.full(2, 0.5), None)  # noqa: E731
+        main = lambda flat, cases, key: (2.0, jnp.ones(2), ({"error": 2.0, "total": 2.0}, 0, 0.0))  # noqa: E731
         parts = (ej.PeakScreen(cases=4, top_k=2), screen_run, screen_grad)
         sampler = lambda key, n: jnp.arange(n, dtype=float)  # noqa: E731
         return _train._evaluator(main, parts, sampler, jax.random.key(0), 2, 0, start, 0.03)(trial, 0)
@@ -427,3 +427,35 @@ def test_the_default_space_holds_exactly_the_gains_the_variant_reads(controller,
     candidates = ("kp", "kI", "k2", "k3", "k4", "w2", "w3", "w4", "eps2", "eps3", "eps4", "gamma", "k2s", "k3s",
                   "k4s")
     assert set(ej.gain_space(controller).names) == {n for n in candidates if reads(n)}
+
+
+def test_the_smoothed_gradient_is_the_antithetic_mean_of_its_directions():
+    # on a smooth loss (PID, fixed steps) with a small sigma, each antithetic difference is the directional
+    # derivative u . g to O(sigma^2): the estimate must be mean_i u_i (u_i . g), g the forward-mode gradient,
+    # with the directions smoothing_directions draws from the key it is given
+    cases = ej.tuning_cases(jax.random.key(3), 2)
+    kw = dict(scenario=SMOOTH, loss=LOSS._replace(bound=0.0), t_final=0.01, t_settle=0.005, solver="rk4", dt=2e-5)
+    forward = ej.loss_program(cases, "pid", "forward", **kw)
+    estimator = ej.SmoothedGradient(sigma=1e-4, directions=3)
+    smoothed = ej.loss_program(cases, "pid", estimator, **kw)
+    key = jax.random.key(11)
+    value, grad, _ = forward(forward.flat0, cases)
+    s_value, s_grad, (terms, n_diverged, _) = smoothed(smoothed.flat0, cases, key=key)
+    u = np.asarray(ej.smoothing_directions(key, 3, forward.flat0.shape[0]))
+    expected = np.mean(u * (u @ np.asarray(grad))[:, None], axis=0)
+    assert float(s_value) == pytest.approx(float(value), rel=1e-12) and int(n_diverged) == 0
+    np.testing.assert_allclose(np.asarray(s_grad), expected, rtol=1e-5, atol=1e-8 * np.max(np.abs(expected)))
+    # fresh directions from another key: another estimate of the same gradient
+    other = np.asarray(smoothed(smoothed.flat0, cases, key=jax.random.key(12))[1])
+    assert not np.allclose(other, s_grad)
+    # tune takes it as its gradient and records it; bad input is refused
+    fixed = lambda k, n: cases  # noqa: E731
+    res = ej.tune(jax.random.key(7), "pid", n_steps=2, batch_size=2, sampler=fixed, gradient=estimator,
+                  learning_rate=0.05, progress=False, **kw)
+    assert res.gradient == "smoothed(sigma=0.0001, directions=3)" and res.accepted.all()
+    assert ej.gains_to_dict(res.gains) != ej.gains_to_dict(res.initial_gains)  # the steps moved the gains
+    for bad in (ej.SmoothedGradient(sigma=0.0), ej.SmoothedGradient(directions=0)):
+        with pytest.raises(ValueError, match="SmoothedGradient"):
+            ej.tune(jax.random.key(7), "pid", gradient=bad, **kw)
+    with pytest.raises(ValueError, match="needs a key"):
+        smoothed(smoothed.flat0, cases)

@@ -32,14 +32,16 @@ from ._program import (
            GRADIENT_MODES,
            REVERSE_FROM_CASES,
            LossProgram,
+           SmoothedGradient,
            loss_program,
            resolve_gradient,
+           smoothing_directions,
 )
 from ._space import TUNING, GainSpace, gain_space, tuning_cases
 from ._train import TuneResult, tune
 from ._validation import Validation, back_off, heldout_summary, select_validated
 
 __all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "REVERSE_FROM_CASES", "LossProgram", "loss_program",
-           "resolve_gradient", "Validation", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult",
+           "SmoothedGradient", "smoothing_directions", "resolve_gradient", "Validation", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult",
            "tune", "tuning_cases", "TUNING", "gains_to_dict", "gains_from_dict", "save_gains", "load_gains",
            "heldout_summary"]

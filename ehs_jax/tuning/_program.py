@@ -22,7 +22,38 @@ from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, D
 from ._loss import PeakScreen, TuneLoss
 from ._space import TUNING, GainSpace, gain_space
 
-__all__ = ["GRADIENT_MODES", "REVERSE_FROM_CASES", "resolve_gradient", "LossProgram", "loss_program"]
+__all__ = ["GRADIENT_MODES", "REVERSE_FROM_CASES", "SmoothedGradient", "smoothing_directions", "resolve_gradient",
+           "LossProgram", "loss_program"]
+
+
+class SmoothedGradient(NamedTuple):
+    """The gradient of the Gaussian-smoothed loss, estimated from primal passes only.
+
+    ``g = 1 / (2 sigma P) sum_i (L(x + sigma u_i) - L(x - sigma u_i)) u_i`` over
+    P = ``directions`` standard normal directions u_i in the tuning space
+    (:func:`smoothing_directions`; fresh ones each step), x the flat
+    parameters: an unbiased estimate of the gradient of
+    ``E[L(x + sigma u)]``, the loss averaged over relative gain changes of
+    about ``sigma``.  It needs no derivative of the loop, so it holds where
+    the loop's own derivative is of no use: a sampled, clipped loop that
+    rails, whose loss is not smooth in the gains below that scale
+    (docs/results/campaign.md).  Costs 2 P + 1 primal passes of the batch
+    per step.  Pass it as :func:`~ehs_jax.tune`'s ``gradient``.
+    """
+
+    sigma: float = 0.03  # the smoothing scale in the tuning space (a relative change of the gains)
+    directions: int = 12  # antithetic pairs per estimate
+
+    def validate(self) -> None:
+        if not (isinstance(self.sigma, (int, float)) and self.sigma > 0 and float(self.sigma) < float("inf")):
+            raise ValueError(f"SmoothedGradient.sigma must be a finite number > 0, got {self.sigma!r}")
+        if not isinstance(self.directions, int) or isinstance(self.directions, bool) or self.directions < 1:
+            raise ValueError(f"SmoothedGradient.directions must be an int >= 1, got {self.directions!r}")
+
+
+def smoothing_directions(key: Array, directions: int, n_params: int, dtype=jnp.float64) -> Array:
+    """(directions, n_params) standard normal directions of a :class:`SmoothedGradient` estimate from key."""
+    return jax.random.normal(key, (directions, n_params), dtype)
 
 
 def _decode(space: GainSpace, base, flat):
@@ -58,8 +89,11 @@ def _loss_fn(static, init_trajectory, space: GainSpace, loss, mesh, traced, base
     return terms["total"], (terms, n_diverged, max_sat)
 
 
-def _value_and_grad_impl(static, init_trajectory, space, loss, gradient, mesh, traced, base, flat, cases):
+def _value_and_grad_impl(static, init_trajectory, space, loss, gradient, mesh, traced, base, flat, cases, key):
     """(loss, d loss / d flat, (terms, n_diverged, max_sat_frac)) by forward or reverse mode; no gradient (None) for "primal".
+
+    A :class:`SmoothedGradient` estimates it from primal passes at ``flat +- sigma u_i``, the
+    directions drawn from key; the loss and aux are those at flat.
 
     Reverse mode leaves the cases to XLA's automatic partitioning: diffrax's
     checkpointed loop cannot be traced inside ``shard_map`` (equinox's
@@ -71,6 +105,14 @@ def _value_and_grad_impl(static, init_trajectory, space, loss, gradient, mesh, t
     if gradient == "primal":
         value, aux = fn(flat)
         return value, None, aux
+    if isinstance(gradient, SmoothedGradient):
+        u = smoothing_directions(key, gradient.directions, flat.shape[0], flat.dtype)
+        # one pass at a time: the memory of a primal pass, one compiled body for all 2 P + 1 points
+        points = jnp.concatenate([flat[None], flat + gradient.sigma * u, flat - gradient.sigma * u])
+        values, auxes = jax.lax.map(fn, points)
+        plus, minus = values[1:1 + gradient.directions], values[1 + gradient.directions:]
+        grad = jnp.mean(((plus - minus) / (2.0 * gradient.sigma))[:, None] * u, axis=0)
+        return values[0], grad, jax.tree_util.tree_map(lambda a: a[0], auxes)
     if gradient == "reverse":
         (value, aux), grad = jax.value_and_grad(fn, has_aux=True)(flat)
         return value, grad, aux
@@ -102,8 +144,9 @@ threshold is where reverse mode overtakes forward mode for the 14 ARC
 parameters on the RK4 engine (experiments/benchmark.py; docs/history.md)."""
 
 
-def resolve_gradient(gradient: str, n_cases: int) -> str:
-    """The gradient mode for a batch of n_cases: "forward" or "reverse" as given; "auto" picks by batch size."""
+def resolve_gradient(gradient, n_cases: int):
+    """The gradient mode for a batch of n_cases: "forward", "reverse" or a :class:`SmoothedGradient` as given;
+    "auto" picks forward or reverse mode by batch size."""
     if gradient == "auto":
         return "reverse" if n_cases >= REVERSE_FROM_CASES else "forward"
     return gradient
@@ -112,14 +155,15 @@ def resolve_gradient(gradient: str, n_cases: int) -> str:
 class LossProgram(NamedTuple):
     """The batch loss of one tuning configuration, or its gradient, as :func:`tune` evaluates it.
 
-    ``program(flat, cases) -> (loss, d loss / d flat, (terms, n_diverged, max_sat_frac))``
+    ``program(flat, cases, key=None) -> (loss, d loss / d flat, (terms, n_diverged, max_sat_frac))``
     with flat (n_params,) the raveled :class:`GainSpace` parameters
     (``flat0`` at the base gains), cases a batch of the size it was built
     for, loss the scalar of ``loss.terms(...)["total"]``, terms that dict,
     n_diverged the number of failed cases (DIVERGED, or stopped by the
     integrator), max_sat_frac the largest fraction of a run at or beyond
     the counted current among the others; the gradient is None in mode
-    "primal".  ``program.metrics(flat, cases)`` gives every case's
+    "primal", and estimated from the directions of ``key`` for a
+    :class:`SmoothedGradient` (which needs one).  ``program.metrics(flat, cases)`` gives every case's
     :class:`CaseMetrics` at flat, ``program.lower(flat, cases)`` the
     lowered program (e.g. for ``.compile().memory_analysis()``).  One
     compilation per configuration (loop, space, loss, mode) and batch shape.
@@ -129,27 +173,31 @@ class LossProgram(NamedTuple):
     init_trajectory: bool    # trajectory initialization
     space: GainSpace
     loss: TuneLoss | PeakScreen
-    mode: str                # "primal", "forward" or "reverse"
+    mode: str | SmoothedGradient  # "primal", "forward", "reverse" or a SmoothedGradient
     mesh: Mesh | None        # the devices the cases are split over
     traced: Traced           # the loop's traced inputs
     base: ARCGains | PIDGains  # the base gains (those at flat0; the fields outside the space stay these)
     flat0: Array
     unravel: Callable
 
-    def _placed(self, flat, cases) -> tuple:
-        """(the mesh of the devices that divide this batch, (traced, base, flat) replicated there, the cases split)."""
+    def _placed(self, flat, cases, *shared) -> tuple:
+        """(the mesh of the devices that divide this batch, (traced, base, flat, *shared) replicated there, the cases split)."""
         sharding = case_sharding(case_count(cases), self.mesh)
-        return sharding.mesh, replicate((self.traced, self.base, flat), sharding.mesh), place(cases, sharding)
+        return sharding.mesh, replicate((self.traced, self.base, flat, *shared), sharding.mesh), place(cases, sharding)
 
-    def _call(self, program, flat, cases):
-        mesh, (traced, base, flat), cases = self._placed(flat, cases)
-        return program(self.static, self.init_trajectory, self.space, self.loss, self.mode, mesh, traced, base, flat, cases)
+    def _call(self, program, flat, cases, key):
+        if isinstance(self.mode, SmoothedGradient) and key is None:
+            raise ValueError("a SmoothedGradient program needs a key for its directions")
+        key = key if isinstance(self.mode, SmoothedGradient) else None  # the other modes draw nothing
+        mesh, (traced, base, flat, key), cases = self._placed(flat, cases, key)
+        return program(self.static, self.init_trajectory, self.space, self.loss, self.mode, mesh, traced, base, flat, cases,
+                       key)
 
-    def __call__(self, flat, cases):
-        return self._call(_value_and_grad, flat, cases)
+    def __call__(self, flat, cases, key=None):
+        return self._call(_value_and_grad, flat, cases, key)
 
-    def lower(self, flat, cases):
-        return self._call(_value_and_grad.lower, flat, cases)
+    def lower(self, flat, cases, key=None):
+        return self._call(_value_and_grad.lower, flat, cases, key)
 
     def metrics(self, flat, cases) -> CaseMetrics:
         """Every case's metrics at flat, for a batch of any size (split over the devices that divide it)."""
@@ -170,8 +218,9 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
         program on any batch like it).
       controller, gains, setup, scenario, space, loss, t_final, solver, rtol, atol, dt, max_steps, t_settle, u_limit: as in :func:`tune`
         (gains: the base gains, the fields outside the space; default the setup's).
-      mode: "primal" (the loss only), "forward" (one jvp per parameter) or
-        "reverse" (checkpointed reverse mode, memory bounded in the horizon).
+      mode: "primal" (the loss only), "forward" (one jvp per parameter),
+        "reverse" (checkpointed reverse mode, memory bounded in the horizon)
+        or a :class:`SmoothedGradient` (primal passes only).
       stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
       devices: the cases are split over these, one program each (default
         those of ``jax.devices()`` that divide the batch size, every process's
@@ -179,8 +228,10 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
     Raises:
       ValueError: for a bad mode, a space of the other controller kind or a bad loss.
     """
-    if mode not in GRADIENT_MODES:
-        raise ValueError(f"mode must be one of {GRADIENT_MODES}, got {mode!r}")
+    if isinstance(mode, SmoothedGradient):
+        mode.validate()
+    elif mode not in GRADIENT_MODES:
+        raise ValueError(f"mode must be one of {GRADIENT_MODES} or a SmoothedGradient, got {mode!r}")
     setup = default_setup() if setup is None else setup
     u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space

@@ -25,7 +25,7 @@ from ..io import atomic_path
 from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER
 from ._gains_io import gains_to_dict
 from ._loss import PeakScreen, TuneLoss
-from ._program import _decode, loss_program, resolve_gradient
+from ._program import SmoothedGradient, _decode, loss_program, resolve_gradient
 from ._space import TUNING, GainSpace, gain_space, tuning_cases
 
 __all__ = ["TuneResult", "tune"]
@@ -41,7 +41,7 @@ class TuneResult(NamedTuple):
     accepted: (n_steps,) bool.  n_rejected: rejected trials.
     grad_norm: (n_steps,) global norm of the gradient of log(loss).
     step_scale: (n_steps,) backtracking factor of each trial.
-    gradient: "forward" or "reverse" (the training batch's).  wall_s: time of all steps, over every
+    gradient: "forward", "reverse" or "smoothed(sigma=..., directions=...)" (the training batch's).  wall_s: time of all steps, over every
     resumed call (compile included; runs checkpointed before this was
     recorded count from their resume).  space: the :class:`GainSpace`.
     """
@@ -101,7 +101,9 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
         screen_grad = None
 
     def total(program, screen_program, flat, k):
-        value, grad, (terms, n_diverged, max_sat) = fetch(program(flat, sampler(k, batch_size)))
+        # the step's key: its batch, its screen pool (1) and a SmoothedGradient's directions (2, 3)
+        value, grad, (terms, n_diverged, max_sat) = fetch(program(flat, sampler(k, batch_size),
+                                                                  key=jax.random.fold_in(k, 2)))
         terms, ok = dict(terms), int(n_diverged) <= max_diverged and float(max_sat) <= max_saturation
         if screen_parts is None or not ok or not np.isfinite(value):  # a rejected trial needs no screen
             return value, grad, terms, ok
@@ -112,7 +114,7 @@ def _evaluator(value_and_grad, screen_parts, sampler, key, batch_size: int, max_
         # starting gains themselves diverge on a few: tuning may not add to those
         n_start = int(np.sum(fetch(screen_run(start, pool)).failed)) if np.any(diverged) else 0
         top = np.argsort(np.asarray(screen.score(m, u_limit)), kind="stable")[::-1][:screen.top_k]
-        peak, peak_grad, _ = fetch(screen_program(flat, pool.take(top)))
+        peak, peak_grad, _ = fetch(screen_program(flat, pool.take(top), key=jax.random.fold_in(k, 3)))
         terms["screen_peak"], terms["total"] = peak, terms["total"] + peak
         return (value + peak, None if grad is None else grad + peak_grad, terms,
                 ok and int(np.sum(diverged)) <= max(allowed, n_start))
@@ -169,15 +171,17 @@ def _check(n_steps, batch_size, gradient, checkpoint_every):
     for name, value in (("n_steps", n_steps), ("batch_size", batch_size), ("checkpoint_every", checkpoint_every)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
-    if gradient not in ("auto", "forward", "reverse"):
-        raise ValueError(f"gradient must be 'auto', 'forward' or 'reverse', got {gradient!r}")
+    if isinstance(gradient, SmoothedGradient):
+        gradient.validate()
+    elif gradient not in ("auto", "forward", "reverse"):
+        raise ValueError(f"gradient must be 'auto', 'forward', 'reverse' or a SmoothedGradient, got {gradient!r}")
 
 
 def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = None,
          scenario: Scenario = TUNING, n_steps: int = 40, batch_size: int = 64,
          sampler: Callable[[Array, int], Cases] = tuning_cases, space: GainSpace | None = None,
          loss: TuneLoss = TuneLoss(), screen: PeakScreen | None = None, learning_rate: float = 0.1, lr_decay: float = 1.0, clip_norm: float = 1.0,
-         optimizer: optax.GradientTransformation | None = None, gradient: str = "auto",
+         optimizer: optax.GradientTransformation | None = None, gradient: str | SmoothedGradient = "auto",
          max_backtracks: int = 6, max_diverged: int = 0, max_saturation: float = 1.0, monotone: bool = False,
          t_final: float | None = None, solver=DEFAULT_SOLVER,
          rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL, dt: float | None = None,
@@ -217,7 +221,11 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
         horizon; faster for large batches, but slower to compile) or
         "auto" (default): reverse mode for a batch of at
         least :data:`REVERSE_FROM_CASES` cases, forward mode below, decided
-        for the training batch and the screen's top_k separately.
+        for the training batch and the screen's top_k separately; or a
+        :class:`SmoothedGradient`: the gradient of the loss averaged over
+        gain changes of its sigma, from primal passes only (for a loop
+        whose own derivative is of no use, e.g. one that rails), with fresh
+        directions each step.
       max_backtracks: consecutive halvings of a rejected step before the
         update is dropped and the accepted point is re-evaluated on a new batch.
       max_diverged: a trial whose batch has more failed cases (DIVERGED, or
@@ -293,12 +301,12 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
                           u_limit, max_saturation, primal_parts)
 
     # the modes as resolved: "auto" resumes a run of the same explicit modes, and vice versa
-    config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, value_and_grad.mode, key,
+    config = _config(controller, space, loss, batch_size, learning_rate, clip_norm, _mode_name(value_and_grad.mode), key,
                      t_final, numerics, scenario, base)
     config.update(max_diverged=max_diverged, max_saturation=max_saturation, monotone=monotone, lr_decay=lr_decay, n_steps_schedule=n_steps if lr_decay != 1 else None,
                   u_limit=u_limit, t_settle=t_settle, screen=None if screen is None else screen._asdict())
     if screen is not None:
-        config["screen_gradient"] = screen_parts[2].mode
+        config["screen_gradient"] = _mode_name(screen_parts[2].mode)
     state = _State(0, flat0, opt.init(flat0), jnp.zeros_like(flat0), 1.0, 0,
                    {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
     path = None if checkpoint_path is None else Path(checkpoint_path)
@@ -329,8 +337,15 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
                       accepted=np.asarray(log["accepted"], dtype=bool),
                       n_rejected=int(np.sum(~np.asarray(log["accepted"], dtype=bool))),
                       grad_norm=as_array(log["grad_norm"]), step_scale=as_array(log["step_scale"]),
-                      gradient=value_and_grad.mode, wall_s=wall, space=space, controller=controller,
+                      gradient=_mode_name(value_and_grad.mode), wall_s=wall, space=space, controller=controller,
                       trials=np.asarray(log["trials"], dtype=float) if log.get("trials") else None)
+
+
+def _mode_name(mode) -> str:
+    """A gradient mode as recorded: "forward", "reverse", or "smoothed(sigma=..., directions=...)"."""
+    if isinstance(mode, SmoothedGradient):
+        return f"smoothed(sigma={mode.sigma!r}, directions={mode.directions!r})"
+    return mode
 
 
 def _project_flat(flat, space: GainSpace, unravel):
