@@ -216,7 +216,7 @@ def test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected(g
     space = ej.gain_space("arc", params=("kp", "k2"))
     flat, unravel = ravel_pytree(space.encode(gains))
     opt = optax.sgd(0.1)
-    stub = lambda trial, cases: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1, 0.4))  # noqa: E731
+    stub = lambda trial, cases, key: (2.0, 2.0 * jnp.ones(2), ({"error": 2.0, "total": 2.0}, 1, 0.4))  # noqa: E731
     state = _train._State(0, flat, opt.init(flat), jnp.zeros(2), 1.0, 0,
                           {"loss": [], "accepted": [], "grad_norm": [], "step_scale": [], "terms": {}})
 
