@@ -42,6 +42,7 @@ from ._train import TuneResult, tune
 from ._validation import Validation, back_off, heldout_summary, select_validated
 
 __all__ = ["GainSpace", "gain_space", "GRADIENT_MODES", "REVERSE_FROM_CASES", "LossProgram", "loss_program",
-           "SmoothedGradient", "smoothing_directions", "resolve_gradient", "Validation", "back_off", "select_validated", "TuneLoss", "PeakScreen", "TuneResult",
+           "SmoothedGradient", "smoothing_directions", "resolve_gradient", "Validation", "back_off", "select_validated",
+           "TuneLoss", "PeakScreen", "TuneResult",
            "tune", "tuning_cases", "TUNING", "gains_to_dict", "gains_from_dict", "save_gains", "load_gains",
            "heldout_summary"]
