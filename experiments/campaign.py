@@ -274,8 +274,10 @@ def main(argv=None) -> dict:
                     help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
     ap.add_argument("--realistic-gradient", choices=("auto", "smoothed"), default="auto",
                     help="the realistic loop's gradient: the loop's own (auto) or ej.SmoothedGradient's estimate")
-    ap.add_argument("--sigma", type=float, default=0.03, help="SmoothedGradient's smoothing scale (tuning space)")
-    ap.add_argument("--directions", type=int, default=12, help="SmoothedGradient's antithetic pairs per step")
+    ap.add_argument("--sigma", type=float, default=ej.SmoothedGradient().sigma,
+                    help="SmoothedGradient's smoothing scale (tuning space)")
+    ap.add_argument("--directions", type=int, default=ej.SmoothedGradient().directions,
+                    help="SmoothedGradient's antithetic pairs per step")
     ap.add_argument("--n-best", type=int, default=3, help="visited points of lowest training loss validated")
     ap.add_argument("--lr", type=float, default=0.3, help="Adam step in the tuning space")
     ap.add_argument("--lr-decay", type=float, default=0.1, help="final learning rate as a fraction of --lr")

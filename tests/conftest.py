@@ -17,10 +17,12 @@ ROOT = Path(__file__).resolve().parents[1]
 # One XLA compilation per program and machine: the test workers, the notebooks' kernels and the
 # subprocesses share JAX's persistent cache, where tests that build the same program load it.  The
 # environment carries it to the kernels and subprocesses; $EHS_JAX_CACHE picks another directory.
+_MIN_COMPILE_S = 0.5
 _CACHE = ej.use_compilation_cache(os.environ.get("EHS_JAX_CACHE") or str(ROOT / ".pytest_cache" / "xla"),
-                                  min_compile_time_s=0.5)
+                                  min_compile_time_s=_MIN_COMPILE_S)
 os.environ.update(EHS_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
-                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+                  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(_MIN_COMPILE_S),
+                  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
 
 
 @pytest.fixture(scope="session")
