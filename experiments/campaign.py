@@ -23,7 +23,10 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
    (``tune``'s ``monotone``): the sampled, clipped loop's loss is not smooth
    in the gains, and a batch's gradient need not point downhill even on
    that batch.  The time at the rail is judged on validation alone, against
-   the start's on the same cases.  The space is the controller's default one
+   the start's on the same cases.  A realistic-loop start that reaches the
+   rail on validation is tuned by ``ej.SmoothedGradient`` (its loop's own
+   derivative is zero or noise there), any other by the loop's own
+   derivative (--realistic-gradient smoothed-where-railing).  The space is the controller's default one
    (``ej.gain_space``): the gains a variant never reads stay out of it.  In
    the matched loop the ARC family starts from the design notes' gains with
    the initialization filter's pole at --filter-pole, PID from
@@ -122,10 +125,12 @@ def _tune(controller, start, scenario, validation, args, key):
     screen = (ej.PeakScreen(cases=args.screen_cases, t_final=args.screen_horizon, top_k=args.screen_top_k,
                             weight=args.peak, pressure_limit=args.pressure_limit)
               if args.screen_cases else None)
-    # the realistic loop's own derivative is of no use where it rails (docs/results/campaign.md): there
-    # --realistic-gradient smoothed descends the loss averaged over gain changes of --sigma instead
-    gradient = (ej.SmoothedGradient(sigma=args.sigma, directions=args.directions)
-                if clipped and args.realistic_gradient == "smoothed" else "auto")
+    # a loop's own derivative is of no use where the clip holds the current at its rail
+    # (docs/results/campaign.md): there the smoothed gradient descends the loss averaged over gain
+    # changes of --sigma; where the start never reaches the rail, the loop's own derivative is exact
+    smoothed = clipped and (args.realistic_gradient == "smoothed"
+                            or (args.realistic_gradient == "smoothed-where-railing" and rail_at_start > 0))
+    gradient = ej.SmoothedGradient(sigma=args.sigma, directions=args.directions) if smoothed else "auto"
     res = ej.tune(key, controller, gains=start, scenario=scenario, n_steps=args.steps, batch_size=args.cases,
                   gradient=gradient,
                   learning_rate=args.lr, lr_decay=args.lr_decay, t_final=args.t_final,
@@ -148,7 +153,8 @@ def _tune(controller, start, scenario, validation, args, key):
               "failed_at_start": fails_at_start, "allow_diverged": allowed,
               "selection": {"step": chosen.step, "fraction": chosen.fraction, "tried": chosen.tried},
               "loss_um": [float(x) if np.isfinite(x) else None for x in res.loss],
-              "accepted": res.accepted.tolist(), "n_rejected": res.n_rejected, "tune_s": res.wall_s,
+              "accepted": res.accepted.tolist(), "n_rejected": res.n_rejected, "gradient": res.gradient,
+              "tune_s": res.wall_s,
               "wall_s": time.perf_counter() - t0}
     return chosen.gains, record
 
@@ -202,14 +208,16 @@ def tables(report: dict) -> str:
                 f"{cfg['steps']} steps x {cfg['cases']} cases x {cfg['t_final']:g} s; validation on "
                 f"{cfg['validation']} cases over {cfg['heldout_t_final']:g} s (mean rms e after "
                 f"{cfg['heldout_t_final'] / 2:g} s).", "",
-                "| controller | gains tuned | validation at start [µm] | kept | validation kept [µm] "
-                "| rejected steps | wall [s] |", "|---|---:|---:|---|---:|---:|---:|"]
+                "| controller | gains tuned | gradient | validation at start [µm] | kept | validation kept [µm] "
+                "| rejected steps | wall [s] |", "|---|---:|---|---:|---|---:|---:|---:|"]
         for c, r in rows.items():
             sel = r["selection"]
             # step 0 is the start; neither a step nor a fraction: the back-off kept the start too
             kept = (f"step {sel['step']}" if sel["step"] else
                     f"back-off {sel['fraction']:g}" if sel["fraction"] is not None else "start")
-            out.append(f"| {LABELS[c]} | {len(r['space'])} | {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
+            # records written before the gradient was: the loop's own
+            out.append(f"| {LABELS[c]} | {len(r['space'])} | {r.get('gradient', '-')} "
+                       f"| {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
                        f"| {kept} | {_fmt(_selected(r)['mean_rms_e'], 1e6)} | {r['n_rejected']} | {r['wall_s']:.0f} |")
         out.append("")
     for s, rows in report["heldout"].items():
@@ -272,8 +280,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--heldout", type=int, default=128, help="held-out cases (the same for every controller)")
     ap.add_argument("--realistic-start", choices=("tuned", "default"), default="tuned",
                     help="the realistic tuning's start: the gains tuned in the matched loop, or the defaults")
-    ap.add_argument("--realistic-gradient", choices=("auto", "smoothed"), default="auto",
-                    help="the realistic loop's gradient: the loop's own (auto) or ej.SmoothedGradient's estimate")
+    ap.add_argument("--realistic-gradient", choices=("smoothed-where-railing", "own", "smoothed"),
+                    default="smoothed-where-railing",
+                    help="the realistic loop's gradient: ej.SmoothedGradient's estimate for a controller whose "
+                         "start reaches the 30 mA rail on validation, the loop's own otherwise (default); "
+                         "the loop's own for every controller; or the estimate for every controller")
     ap.add_argument("--sigma", type=float, default=ej.SmoothedGradient().sigma,
                     help="SmoothedGradient's smoothing scale (tuning space)")
     ap.add_argument("--directions", type=int, default=ej.SmoothedGradient().directions,
