@@ -154,6 +154,19 @@ def test_sampled_data_late_window_does_not_depend_on_how_its_start_rounds():
     np.testing.assert_allclose(list(rms.values()), rms[0.0], rtol=1e-7)
 
 
+def test_sampled_data_max_e_is_over_the_late_window_only():
+    # every control instant saved: max_e is the largest |e| over t >= t_settle, instants and the refined
+    # peaks between them.  From a 5 mm initial error the transient before t_settle is larger, so a
+    # window that also counted the ends of the intervals before t_settle would report its maximum
+    sol = _sim(control_dt=2e-4, save_every=1, x0=jnp.array([0.005, 0.0, 0.0, 0.0]))
+    t, e = np.asarray(sol.t), np.abs(np.asarray(sol.e))
+    late = np.max(e[t >= SETTLE])
+    assert np.max(e[t < SETTLE]) > 3 * late  # measured: 4.1
+    # between instants |e| can rise above the instants' values, by O(Ts^2) of its curvature
+    # (measured: 2.5e-3 above the instants' max)
+    assert late <= float(sol.metrics.max_e) <= late * (1 + 1e-2)
+
+
 def test_fixed_step_rk4_reproduces_the_first_versions_committed_comparison():
     # results/compare/compare.json of the first version (RK4 at 2e-5 s, Coulomb friction, metrics
     # from every 50th step), kept as tests/data/compare_rk4_v1.json

@@ -270,7 +270,8 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
             values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
-            return values, _Maxima(s >= opens, on, on, on)
+            # the window as the quadrature's: an interval that ends where it opens holds none of it
+            return values, _Maxima((s >= opens) & in_window, on, on, on)
 
         return dfx.diffeqsolve(dfx.ODETerm(vf), Monitored(solver, monitor), 0.0, Ts, dt0,
                                jnp.concatenate([x0, jnp.zeros(2, dtype)]),
