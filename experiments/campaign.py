@@ -26,10 +26,11 @@ each controller (ARC, DRC, AC, ARC-practical, PID):
    the start's on the same cases.  A realistic-loop start that reaches the
    rail on validation is tuned by ``ej.SmoothedGradient`` (its loop's own
    derivative is zero or noise there), any other by the loop's own
-   derivative (--realistic-gradient smoothed-where-railing).  The space is the controller's default one
-   (``ej.gain_space``): the gains a variant never reads stay out of it.  In
-   the matched loop the ARC family starts from the design notes' gains with
-   the initialization filter's pole at --filter-pole, PID from
+   derivative (--realistic-gradient smoothed-where-railing).  The space is
+   the controller's default one (``ej.gain_space``): the gains a variant
+   never reads stay out of it.  In the matched loop the ARC family starts
+   from the design notes' gains with the initialization filter's pole at
+   --filter-pole, PID from
    ``ej.PIDGains()``; in the realistic loop every controller starts from its
    gains tuned in the matched loop (--realistic-start tuned): at the default
    gains the 2 kHz sampled loop railed at the 30 mA clip, a limit cycle
@@ -215,7 +216,7 @@ def tables(report: dict) -> str:
             # step 0 is the start; neither a step nor a fraction: the back-off kept the start too
             kept = (f"step {sel['step']}" if sel["step"] else
                     f"back-off {sel['fraction']:g}" if sel["fraction"] is not None else "start")
-            # records written before the gradient was: the loop's own
+            # '-': a record from before the gradient was recorded (the loop's own)
             out.append(f"| {LABELS[c]} | {len(r['space'])} | {r.get('gradient', '-')} "
                        f"| {_fmt(r['validation_at_start']['mean_rms_e'], 1e6)} "
                        f"| {kept} | {_fmt(_selected(r)['mean_rms_e'], 1e6)} | {r['n_rejected']} | {r['wall_s']:.0f} |")
