@@ -251,18 +251,21 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
         # diffrax checks them at trace time, so the program has no host callback and
         # JAX's persistent cache (use_compilation_cache) can store it
         opens = _opens_in_interval(traced.t_settle, t0, Ts)
-        # the late window in local time; none of it where it opens at the interval's end (the end
-        # stages of Tsit5 and Dopri carry weight, so a t0 + Ts that rounds past t_settle would count
-        # the last step's integrand)
+        # the late window in local time, one predicate for the quadrature and the maxima; none of it
+        # where it opens at the interval's end (the end stages of Tsit5 and Dopri carry weight, so a
+        # t0 + Ts that rounds past t_settle would count the last step's integrand, and the maxima
+        # would count the end point of every interval before t_settle)
         in_window = opens < Ts
+
+        def late(s):
+            return (s >= opens) & in_window
 
         def vf(s, y, args):
             t = t0 + s
             x = y[:nx]
             physical = loop.to_physical(x)
             e = physical[0] - loop.ref(t)[0]
-            late = ((s >= opens) & in_window).astype(dtype)
-            return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late * e ** 2,
+            return jnp.concatenate([loop.plant_rhs(t, x, u), jnp.stack([late(s).astype(dtype) * e ** 2,
                                                                          at_force_limit(loop, physical)])])
 
         def monitor(s, y, f):
@@ -270,8 +273,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
             x = loop.to_physical(y[:nx])
             zero, on = jnp.zeros((), dtype), jnp.asarray(True)
             values = _Maxima(jnp.abs(x[0] - loop.ref(t)[0]), zero, zero, loop.force_ratio(x))
-            # the window as the quadrature's: an interval that ends where it opens holds none of it
-            return values, _Maxima((s >= opens) & in_window, on, on, on)
+            return values, _Maxima(late(s), on, on, on)
 
         return dfx.diffeqsolve(dfx.ODETerm(vf), Monitored(solver, monitor), 0.0, Ts, dt0,
                                jnp.concatenate([x0, jnp.zeros(2, dtype)]),
