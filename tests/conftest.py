@@ -1,6 +1,9 @@
 """Shared fixtures.  float64 and strict dtype promotion are set here, explicitly."""
 
+import json
 import os
+import time
+from collections import defaultdict
 from pathlib import Path
 
 import jax
@@ -23,6 +26,36 @@ _CACHE = ej.use_compilation_cache(os.environ.get("EHS_JAX_CACHE") or str(ROOT / 
 os.environ.update(EHS_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(_MIN_COMPILE_S),
                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="-1")
+
+# $EHS_JAX_TEST_PROFILE=DIR: each worker appends, per test, its wall time, the seconds JAX spent
+# tracing, lowering and compiling in it, and each program that took a second or more to compile, to
+# DIR/<worker>.jsonl: where the suite's time goes (notebook kernels and subprocesses are other
+# processes, not counted).
+_PROFILE = os.environ.get("EHS_JAX_TEST_PROFILE")
+if _PROFILE:
+    _SPENT, _PROGRAMS = defaultdict(float), []
+    _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+               "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+               "/jax/core/compile/backend_compile_duration": "compile"}
+
+    def _spent(name, duration, fun_name="?", **_):
+        if name in _EVENTS:
+            _SPENT[_EVENTS[name]] += duration
+            if _EVENTS[name] == "compile" and duration >= 1.0:
+                _PROGRAMS.append((fun_name, round(duration, 2)))
+
+    jax.monitoring.register_event_duration_secs_listener(_spent)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        before, t0 = dict(_SPENT), time.perf_counter()
+        _PROGRAMS.clear()
+        yield
+        row = {"test": item.nodeid, "wall": time.perf_counter() - t0,
+               **{k: _SPENT[k] - before.get(k, 0.0) for k in _EVENTS.values()}, "programs": list(_PROGRAMS)}
+        Path(_PROFILE).mkdir(parents=True, exist_ok=True)
+        with open(Path(_PROFILE) / f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
 
 
 @pytest.fixture(scope="session")
