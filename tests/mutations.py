@@ -60,9 +60,9 @@ MUTATIONS = {
         "ehs_jax.controllers._arc", "_step1", "h2 = (thM[0] ** 2 *", "h2 = (bounds.theta_min[0] ** 2 *",
         "(15): theta1min in place of theta1M in h2"),
     "projection_is_clip": Mutation(
-        "ehs_jax.controllers._arc", "_theta_pi",
-        "smooth_projection(th[i], bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])",
-        "jnp.clip(th[i], bounds.theta_min[i], bounds.theta_max[i])",
+        "ehs_jax.controllers._arc", "_project",
+        "smooth_projection(th, bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])",
+        "jnp.clip(th, bounds.theta_min[i], bounds.theta_max[i])",
         "Property 1: the smooth projection replaced by a clip to Omega_theta"),
 }
 

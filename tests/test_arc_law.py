@@ -263,6 +263,36 @@ def test_dense_and_sparse_partials_give_the_same_law(rng, model, gains, bounds):
         np.testing.assert_allclose(thd_d, thd_s, rtol=1e-11)
 
 
+def test_the_laws_expansion_of_the_projection_is_the_projection(rng, model, gains, bounds):
+    # arc_control expands the projection to second order at its point (arc._bind); with the
+    # projection itself in every nested jvp (no anchor) the law is the same to round-off: its
+    # outputs, their theta_hat Jacobian (a gradient through a simulation) and a second directional
+    # derivative (reaching pi's third derivative through the expansion's coefficients), inside
+    # Omega_theta and in both margins
+    def outputs(theta_hat, P, anchored):
+        Q = P._replace(theta_hat=tuple(theta_hat[i] for i in range(3)))
+        law = arc_mod._bind(Q, model, gains, bounds, ej.ARC) if anchored else _law(model, gains, bounds)
+        u, thd, diag = arc_mod._step3(Q, law)
+        return jnp.concatenate([u[None], thd, jnp.stack([diag[k] for k in ("V4", "alpha3", "u_s")])])
+
+    def derivatives(theta_hat, v, P, anchored):
+        f = lambda th: outputs(th, P, anchored)  # noqa: E731
+        second = jax.jvp(lambda th: jax.jvp(f, (th,), (v,))[1], (theta_hat,), (v,))[1]
+        return f(theta_hat), jax.jacfwd(f)(theta_hat), second
+
+    derivatives = jax.jit(derivatives, static_argnums=3)
+    margins = 0
+    for _ in range(4):
+        P = _random_point(rng, bounds)
+        th = jnp.stack(P.theta_hat)
+        margins += int(np.sum((np.asarray(th) < bounds.theta_min) | (np.asarray(th) > bounds.theta_max)))
+        v = jnp.asarray(rng.standard_normal(3)) * (bounds.theta_max - bounds.theta_min)
+        for a, b in zip(derivatives(th, v, P, True), derivatives(th, v, P, False)):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b)), np.max(np.abs(a - b)) / np.max(np.abs(b))
+    assert margins >= 3  # the expansion's second-order term is exercised, not only the identity inside
+
+
 def test_arc_control_public_signature(model, gains, bounds):
     x = jnp.array([0.01, 0.1, 1e6, 1e-5])
     th = ej.theta_from_plant(model)

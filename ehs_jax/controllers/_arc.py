@@ -18,7 +18,9 @@ partials enter (28) and (42) only contracted with Gamma tau, so each such
 contraction is one jvp rather than three.  A calculable derivative is a
 single directional derivative along the *calculable flow*
 (:func:`_calculable_flow`):
-(x2, x2_hat', x3_hat', ., e1, 0, x1d' ... x1d'''').
+(x2, x2_hat', x3_hat', ., e1, 0, x1d' ... x1d'''').  The smooth projection
+enters as its second-order expansion at the point (:class:`_Anchor`): the
+nested jvps never move theta_hat further than that.
 
 The comparison controllers are configurations of this one law
 (:class:`ARCConfig`): DRC turns adaptation off, AC turns the robust terms off,
@@ -92,12 +94,30 @@ def _point(x: ArrayLike, xi: ArrayLike, theta_hat: ArrayLike, r: ArrayLike) -> _
 _X2, _X3, _XI, _THETA, _R = 1, 2, 4, 5, 8
 
 
+class _Anchor(NamedTuple):
+    """The projection's second-order Taylor expansion at the law's own estimates.
+
+    The law evaluates the projection only at its point's theta_hat, moved
+    by its nested jvps: the theta_hat derivatives of (28), (42) take it to
+    second order (d^2 alpha2 / d theta_hat^2), and no deeper.  So inside the
+    law pi(theta) = pi0 + d (pi1 + d pi2/2), d = theta - theta_hat, is the
+    projection: the same value and the same first two derivatives, each
+    computed once per law evaluation rather than at every order of every
+    nested direction.  Derivatives taken from outside the law (gradients
+    through a simulation) reach pi0, pi1, pi2 through the projection itself.
+    """
+
+    theta_hat: tuple  # 3 scalars: the point's estimates (the very leaves of its _Point)
+    coef: tuple       # 3 (pi, pi', pi''/2) at theta_hat
+
+
 class _Law(NamedTuple):
     model: PlantParams  # the controller's nominal model
     gains: ARCGains
     bounds: Bounds
     config: ARCConfig
     partials: str = "sparse"  # how _partials linearizes (static): "sparse" or "dense"
+    anchor: _Anchor | None = None  # the projection's expansion at the point (_bind); None: the projection itself
 
 
 class _Partials(NamedTuple):
@@ -106,11 +126,33 @@ class _Partials(NamedTuple):
     dot_c: Array    # calculable time derivative (23)/(38)
 
 
+def _project(th: ArrayLike, bounds: Bounds, i: int) -> Array:
+    """Component i of the smooth projection (Property 1)."""
+    return smooth_projection(th, bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])
+
+
 def _theta_pi(th: tuple, law: _Law) -> tuple:
     """Projected estimates, one component at a time (keeps their tangents separate)."""
-    bounds = law.bounds
-    return tuple(smooth_projection(th[i], bounds.theta_min[i], bounds.theta_max[i], bounds.eps_theta[i])
-                 for i in range(3))
+    if law.anchor is None:
+        return tuple(_project(th[i], law.bounds, i) for i in range(3))
+    out = []
+    for leaf, at, (pi0, pi1, pi2_half) in zip(th, law.anchor.theta_hat, law.anchor.coef):
+        if leaf is at:  # not moved by any of the law's own jvps
+            out.append(pi0)
+        else:
+            d = leaf - at
+            out.append(pi0 + d * (pi1 + d * pi2_half))
+    return tuple(out)
+
+
+def _bind(P: _Point, model: PlantParams, g: ARCGains, b: Bounds, config: ARCConfig, partials: str = "sparse") -> _Law:
+    """The law at point P, the projection expanded there (:class:`_Anchor`)."""
+    coef = []
+    for i, th in enumerate(P.theta_hat):
+        first = lambda t: jax.jvp(lambda s: _project(s, b, i), (t,), (jnp.ones_like(t),))  # noqa: E731
+        (pi0, pi1), (_, pi2) = jax.jvp(first, (th,), (jnp.ones_like(th),))
+        coef.append((pi0, pi1, 0.5 * pi2))
+    return _Law(model, g, b, config, partials, _Anchor(P.theta_hat, tuple(coef)))
 
 
 def _model_friction(x2: ArrayLike, law: _Law) -> Array:
@@ -345,13 +387,14 @@ def arc_control(x: ArrayLike, xi: ArrayLike, theta_hat: ArrayLike, r: ArrayLike,
     """
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
-    return _step3(_point(x, xi, theta_hat, r), _Law(p_model, g, b, config, partials))
+    P = _point(x, xi, theta_hat, r)
+    return _step3(P, _bind(P, p_model, g, b, config, partials))
 
 
 def lyapunov_V4(x, xi, theta_hat, r, p_model, g, b, config: ARCConfig = ARC) -> Array:
     """V4 = (w2 z2^2 + w3 z3^2 + w4 z4^2)/2 (39) at one state, as a differentiable function."""
     P = _point(x, xi, theta_hat, r)
-    law = _Law(p_model, g, b, config)
+    law = _bind(P, p_model, g, b, config)
     alpha3, s2 = _step2(P, law)
     z4 = _load_flow(P, law) - alpha3
     return 0.5 * (g.w2 * s2.s1.z2 ** 2 + g.w3 * s2.z3 ** 2 + g.w4 * z4 ** 2)
