@@ -266,9 +266,9 @@ def test_dense_and_sparse_partials_give_the_same_law(rng, model, gains, bounds):
 def test_the_laws_expansion_of_the_projection_is_the_projection(rng, model, gains, bounds):
     # arc_control expands the projection to second order at its point (arc._bind); with the
     # projection itself in every nested jvp (no anchor) the law is the same to round-off: its
-    # outputs, their theta_hat Jacobian (a gradient through a simulation) and a second directional
-    # derivative (reaching pi's third derivative through the expansion's coefficients), inside
-    # Omega_theta and in both margins
+    # outputs and their first and second derivatives along a random theta_hat direction (as a
+    # gradient through a simulation takes them; the second reaches pi's third derivative through
+    # the expansion's coefficients), inside Omega_theta and in both margins
     def outputs(theta_hat, P, anchored):
         Q = P._replace(theta_hat=tuple(theta_hat[i] for i in range(3)))
         law = arc_mod._bind(Q, model, gains, bounds, ej.ARC) if anchored else _law(model, gains, bounds)
@@ -276,9 +276,9 @@ def test_the_laws_expansion_of_the_projection_is_the_projection(rng, model, gain
         return jnp.concatenate([u[None], thd, jnp.stack([diag[k] for k in ("V4", "alpha3", "u_s")])])
 
     def derivatives(theta_hat, v, P, anchored):
-        f = lambda th: outputs(th, P, anchored)  # noqa: E731
-        second = jax.jvp(lambda th: jax.jvp(f, (th,), (v,))[1], (theta_hat,), (v,))[1]
-        return f(theta_hat), jax.jacfwd(f)(theta_hat), second
+        first = lambda th: jax.jvp(lambda t: outputs(t, P, anchored), (th,), (v,))  # noqa: E731
+        (value, d1), (_, d2) = jax.jvp(first, (theta_hat,), (v,))
+        return value, d1, d2
 
     derivatives = jax.jit(derivatives, static_argnums=3)
     margins = 0
