@@ -34,6 +34,7 @@ os.environ.update(EHS_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
 _PROFILE = os.environ.get("EHS_JAX_TEST_PROFILE")
 if _PROFILE:
     _SPENT, _PROGRAMS = defaultdict(float), []
+    Path(_PROFILE).mkdir(parents=True, exist_ok=True)
     _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
                "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
                "/jax/core/compile/backend_compile_duration": "compile"}
@@ -53,7 +54,6 @@ if _PROFILE:
         yield
         row = {"test": item.nodeid, "wall": time.perf_counter() - t0,
                **{k: _SPENT[k] - before.get(k, 0.0) for k in _EVENTS.values()}, "programs": list(_PROGRAMS)}
-        Path(_PROFILE).mkdir(parents=True, exist_ok=True)
         with open(Path(_PROFILE) / f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')}.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
 
