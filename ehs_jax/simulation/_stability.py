@@ -23,7 +23,11 @@ def _linear_modes(static: Static, init_trajectory: bool, traced: Traced):
     return jax.jacfwd(lambda f: ravel_pytree(loop.rhs(0.0, unravel(f))[0])[0])(flat)
 
 
-_linear_modes_jit = jax.jit(_linear_modes, static_argnums=(0, 1))
+# The check runs once per configuration, so its compile is all it costs: XLA's classic CPU emitters
+# build this program in ~0.65 of the time its fusion emitters take, with bit-identical entries
+# (docs/performance.md). Other backends ignore the option. The simulations keep XLA's defaults.
+_FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
+_linear_modes_jit = jax.jit(_linear_modes, static_argnums=(0, 1), compiler_options=_FAST_COMPILE)
 
 
 def check_rk4_stability(static: Static, init_trajectory: bool, traced: Traced) -> None:
