@@ -24,8 +24,9 @@ def _linear_modes(static: Static, init_trajectory: bool, traced: Traced):
 
 
 # The check runs once per configuration, so its compile is all it costs: XLA's classic CPU emitters
-# build this program in ~0.65 of the time its fusion emitters take, with bit-identical entries
-# (docs/performance.md). Other backends ignore the option. The simulations keep XLA's defaults.
+# build this program in ~0.6 of the time its fusion emitters take, with the same entries to the ulp
+# (docs/performance.md). A CPU option: XLA's other backends do not read it. The simulations keep
+# XLA's defaults.
 _FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
 _linear_modes_jit = jax.jit(_linear_modes, static_argnums=(0, 1), compiler_options=_FAST_COMPILE)
 
