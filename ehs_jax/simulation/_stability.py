@@ -23,18 +23,19 @@ def _linear_modes(static: Static, init_trajectory: bool, traced: Traced):
     return jax.jacfwd(lambda f: ravel_pytree(loop.rhs(0.0, unravel(f))[0])[0])(flat)
 
 
-# The check runs once per configuration, so its compile is all it costs: XLA's classic CPU emitters
-# build this program in ~0.6 of the time its fusion emitters take, with the same entries to the ulp
-# (docs/performance.md). A CPU option: XLA's other backends do not read it. The simulations keep
-# XLA's defaults.
-_FAST_COMPILE = {"xla_cpu_use_fusion_emitters": False}
-_linear_modes_jit = jax.jit(_linear_modes, static_argnums=(0, 1), compiler_options=_FAST_COMPILE)
+_linear_modes_jit = jax.jit(_linear_modes, static_argnums=(0, 1))
+# The check runs once per configuration, so its compile is all it costs. On CPU, XLA's classic
+# emitters build it faster than its fusion emitters, with the same entries to the ulp
+# (docs/history.md). The option is XLA's CPU one, so other backends compile with their defaults.
+_linear_modes_cpu = jax.jit(_linear_modes, static_argnums=(0, 1),
+                            compiler_options={"xla_cpu_use_fusion_emitters": False})
 
 
 def check_rk4_stability(static: Static, init_trajectory: bool, traced: Traced) -> None:
     # the horizon and saving do not change the modes: share one compilation
     st_modes = dataclasses.replace(static, n_control=1, save_every=1)
-    jac = np.asarray(_linear_modes_jit(st_modes, init_trajectory, traced))
+    modes = _linear_modes_cpu if jax.default_backend() == "cpu" else _linear_modes_jit
+    jac = np.asarray(modes(st_modes, init_trajectory, traced))
     if not np.all(np.isfinite(jac)):
         return  # an ill-posed start is reported per case by the run itself
     lam = np.linalg.eigvals(jac)
