@@ -313,18 +313,19 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     # test_gradients, which checks the adaptive derivative another way).
     smooth = ej.MATCHED._replace(plant_friction="tanh")
     tight = dict(solver="rk4", dt=2e-5)
-    static, init_trajectory, traced = prepare_batch(ej.cases_from_unit(q, box, SETUP), "arc", setup=SETUP, t_final=T_FINAL,
-                                  t_settle=T_SETTLE, scenario=smooth, **tight)
-    # ARC and DRC on a controller axis, at the shapes the joint search below uses
-    # ((2, 2, 6) for gradients, (2, 8, 6) for its random baseline), so that it
-    # reuses these two compilations
-    configs = jax.tree_util.tree_map(lambda a, b: jnp.stack([jnp.asarray(a, jnp.float64), jnp.asarray(b, jnp.float64)]),
-                                     ej.ARC, ej.DRC)
-    args = (static, init_trajectory, ej.case_sharding(2).mesh, traced, configs, box, SETUP)  # the mesh the search picks for 2 or 8 starts
-    value, _, grad = wc_mod._value_and_grad(*args, jnp.stack([q, q]))
+    # the search's own programs: ARC and DRC on a controller axis, the batch prepared and placed as the
+    # search prepares and places it, at the shapes it uses ((2, 2, 6) for
+    # gradients, (2, 8, 6) for its random baseline), so that the joint search below reuses these compilations
+    _, first, configs = wc_mod._family(["arc", "drc"])
+    static, init_trajectory, traced = prepare_batch(ej.cases_from_unit(q, box, SETUP), first, setup=SETUP,
+                                                    t_final=T_FINAL, t_settle=T_SETTLE, scenario=smooth, **tight)
+    mesh, put, shared = wc_mod._lanes(2, (traced, configs, box, SETUP), None)
+    value, _, grad = wc_mod._value_and_grad(static, init_trajectory, mesh, *shared, put(jnp.stack([q, q])))
+    mesh_8, put_8, shared_8 = wc_mod._lanes(8, (traced, configs, box, SETUP), None)
 
     def forward(points):  # (n, 6) -> (2, n) rms_e, evaluated 8 points per call
-        out = [wc_mod._forward(*args, jnp.stack([points[i:i + 8]] * 2))[0] for i in range(0, points.shape[0], 8)]
+        out = [wc_mod._forward(static, init_trajectory, mesh_8, *shared_8, put_8(jnp.stack([points[i:i + 8]] * 2)))[0]
+               for i in range(0, points.shape[0], 8)]
         return jnp.concatenate(out, axis=1)
 
     h = 1e-5

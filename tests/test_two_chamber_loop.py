@@ -152,19 +152,23 @@ def test_time_at_the_force_limit_is_the_trajectorys(pushed):
 
 
 def test_gradient_through_the_two_chamber_loop_matches_finite_differences():
-    """d rms_e / d C_in and d air_fraction by jax.grad through a fixed-step (RK4) two-chamber run, against
-    central differences (relative step 1e-4; the map is smooth in both, so O(h^2) ~ 1e-8 agreement)."""
+    """d rms_e / d C_in and d air_fraction by forward-mode AD through a fixed-step (RK4) two-chamber run,
+    against central differences (relative step 1e-4; the map is smooth in both, so O(h^2) ~ 1e-8 agreement).
+
+    Forward mode: two parameters, and the plant's derivative rules are the same in either mode (reverse
+    mode through the fixed-step engine is test_controller's gradient test)."""
     cyl0 = ej.CylinderParams()
 
     def rms(c_in, air):
         cyl = dataclasses.replace(cyl0, C_in=c_in, air_fraction=air)
         sol = ej.simulate(SETUP.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=0.02,
                           t_settle=0.01, solver="rk4", dt=2e-5, theta_hat0=SETUP.theta_hat0, cylinder=cyl,
-                          plant_friction="tanh", x0=jnp.array([1e-3, 0.0, 1e5, 0.0]), save_every=1000)
+                          plant_friction="tanh", x0=jnp.array([1e-3, 0.0, 1e5, 0.0]), save_every=1000,
+                          adjoint="forward")
         return sol.metrics.rms_e
 
     x = (jnp.asarray(cyl0.C_in), jnp.asarray(cyl0.air_fraction))
-    grad = jax.jit(jax.grad(rms, argnums=(0, 1)))(*x)
+    grad = jax.jit(jax.jacfwd(rms, argnums=(0, 1)))(*x)
     f = jax.jit(rms)
     for i, g in enumerate(grad):
         h = 1e-4 * x[i]

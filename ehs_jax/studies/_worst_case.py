@@ -204,7 +204,11 @@ def _single(controllers) -> bool:
 
 def _family(controllers) -> tuple[list, Any, Any]:
     """(names, the controller to prepare the batch with, stacked variants or None) of the controllers
-    searched together: variants of one law on a leading axis, or one controller alone."""
+    searched together: variants of one law on a leading axis, or one controller alone.
+
+    The batch is prepared with the first controller, as ``run_batch`` prepares it (its variant traced):
+    the search's runs replace that variant by each row's, and its fixed-step dt check is ``run_batch``'s.
+    """
     items = [controllers] if _single(controllers) else list(controllers)
     if not items:
         raise ValueError("controller: give at least one controller")
@@ -219,7 +223,7 @@ def _family(controllers) -> tuple[list, Any, Any]:
         raise ValueError(f"controllers searched together must differ, got {names}")
     configs = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x, jnp.result_type(float)) for x in a]),
                                      *(variant for _, variant in resolved))
-    return names, resolved[0][0], configs
+    return names, items[0], configs
 
 
 def worst_case_search(key: ArrayLike, controller="arc", *, n_starts: int = 16, n_iters: int = 10,
