@@ -97,17 +97,25 @@ def test_theorem1a_without_trajectory_initialization_uses_48(model, bounds, tune
     assert np.all(V4[:, 1] > 10 * np.asarray(tuned_gains.theorem_bound(np.asarray(sol.t)[:, 1])))
 
 
+@pytest.fixture(scope="module")
+def default_engine_metrics(model, bounds):
+    """jit(vmap(simulate)) on the default engine over 0.5 s -> CaseMetrics per case; the law's variant and
+    gains are traced arguments (float64), so every variant and gain set shares one compilation."""
+    def one(theta, theta_hat0, dist, x0, config, g):
+        return ej.simulate(_plant_from_theta(model, theta), model, g, bounds, REF, t_final=0.5,
+                           theta_hat0=theta_hat0, disturbance=dist, x0=x0, controller=config, ts=[0.5]).metrics
+
+    run = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None)))
+    as_f64 = functools.partial(jax.tree_util.tree_map, lambda a: jnp.asarray(a, jnp.float64))
+    return lambda *cases, config, gains: run(*cases, as_f64(config), as_f64(gains))
+
+
 @pytest.mark.parametrize("config", [ej.ARC, ej.DRC], ids=["ARC", "DRC"])
-def test_theorem1a_bound_holds_on_the_default_engine(config, model, gain_set, bounds):
+def test_theorem1a_bound_holds_on_the_default_engine(config, gain_set, model, bounds, default_engine_metrics):
     # the default engine (Tsit5, error control) at the default and the tuned (kI = 96) gains, 0.5 s:
     # max_V4_ratio is V4 / bound at every accepted step, the exact maxima of the engine's metrics
     theta, theta_hat0, dist, x0 = _admissible_cases(jax.random.key(4), 32, bounds, model)
-
-    def one(theta, theta_hat0, dist, x0):
-        return ej.simulate(_plant_from_theta(model, theta), model, gain_set, bounds, REF, t_final=0.5,
-                           theta_hat0=theta_hat0, disturbance=dist, x0=x0, controller=config, ts=[0.5]).metrics
-
-    m = jax.jit(jax.vmap(one))(theta, theta_hat0, dist, x0)
+    m = default_engine_metrics(theta, theta_hat0, dist, x0, config=config, gains=gain_set)
     assert np.all(np.asarray(m.status) == 0) and np.all(np.asarray(m.V4_0) == 0.0)
     ratio = np.asarray(m.max_V4_ratio)
     assert np.all(ratio <= 1.0), ratio.max()
