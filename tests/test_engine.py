@@ -94,9 +94,10 @@ def test_a_step_budget_is_its_own_status_and_divergence_another():
     assert int(m.status) == int(ej.Status.MAX_STEPS) and bool(m.failed) and not bool(m.diverged)
     assert 0 < float(m.t_end) < T and int(m.n_steps) + int(m.n_rejected) == 20
     assert np.all(np.isfinite(np.asarray(short.x)))  # rows after the end hold the last state
-    tight = _sim(divergence_threshold=1e-4, ts=[0.0, T])
+    # the same budget and program: a threshold crossed within it (measured: after 13 steps) is a divergence
+    tight = _sim(max_steps=20, divergence_threshold=1e-4, ts=[0.0, T])
     assert int(tight.status) & int(ej.Status.DIVERGED) and float(tight.metrics.t_end) < T
-    assert not int(tight.status) & int(ej.Status.MAX_STEPS)
+    assert not int(tight.status) & int(ej.Status.MAX_STEPS) and int(tight.metrics.n_steps) < 20
 
 
 def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
