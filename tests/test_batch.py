@@ -314,8 +314,8 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     smooth = ej.MATCHED._replace(plant_friction="tanh")
     tight = dict(solver="rk4", dt=2e-5)
     # the search's own programs: ARC and DRC on a controller axis, the batch prepared and placed as the
-    # search prepares and places it, at the shapes it uses ((2, 2, 6) for
-    # gradients, (2, 8, 6) for its random baseline), so that the joint search below reuses these compilations
+    # search prepares and places it, at the shapes it uses ((2, 2, 6) for gradients, (2, 8, 6) for its
+    # random baseline), so that the joint search below reuses these compilations
     _, first, configs = wc_mod._family(["arc", "drc"])
     static, init_trajectory, traced = prepare_batch(ej.cases_from_unit(q, box, SETUP), first, setup=SETUP,
                                                     t_final=T_FINAL, t_settle=T_SETTLE, scenario=smooth, **tight)
