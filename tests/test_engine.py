@@ -57,8 +57,11 @@ def test_quadrature_metrics_equal_an_independent_reduction_of_the_dense_solution
         return simpson(f[part], x=ts[part])
 
     np.testing.assert_allclose(m.rms_e, np.sqrt(integral(e ** 2, tail) / (T - SETTLE)), rtol=1e-9)
-    # u has a start-up spike of ~10 us, which Simpson on the 1 us grid resolves to ~1e-7 (measured 2e-7)
-    np.testing.assert_allclose(m.rms_u, np.sqrt((integral(u ** 2, head) + integral(u ** 2, tail)) / T), rtol=1e-6)
+    # u jumps (6.07 -> 4.68 mA within 1 us at t = 6.533 ms) where Q_L changes sign under P_L = -1.8 MPa:
+    # the flow gain sqrt(Ps - sgn(Q_L) P_L) that u divides by jumps there.  Simpson across the jump on the 1 us
+    # grid is off by up to h d(u^2) / (2 int u^2) = 2.6e-5 in rms_u, and the solver's quadrature by the
+    # part of its straddling step past the jump (measured 5e-7 to 8.8e-6 over rtol 3e-12 to 1.25e-11)
+    np.testing.assert_allclose(m.rms_u, np.sqrt((integral(u ** 2, head) + integral(u ** 2, tail)) / T), rtol=3e-5)
     # maxima over accepted steps, peaks refined: within the dense grid's own sampling error of its max
     for got, want in ((m.max_u, np.max(np.abs(u))), (m.max_e, np.max(np.abs(e[late])))):
         assert abs(float(got) / want - 1) < 1e-6, (float(got), want)
