@@ -18,10 +18,22 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 ROOT = Path(__file__).resolve().parents[1]
 
 # One XLA compilation per program and machine: the test workers, the notebooks' kernels and the
-# subprocesses share JAX's persistent cache, where tests that build the same program load it.  The
-# environment carries it to the kernels and subprocesses; $EHS_JAX_CACHE picks another directory.
+# subprocesses share JAX's persistent cache, where tests that build the same program load it.  It lives
+# outside the clone, under the user's cache directory and keyed by the jax and jaxlib versions, so a run
+# after another on the same machine (a fresh clone's CI included) starts warm; JAX keys each entry by
+# the program and the XLA version too, so a stale entry is never loaded.  The environment carries it to
+# the kernels and subprocesses; $EHS_JAX_CACHE picks another directory.
 _MIN_COMPILE_S = 0.5
-_CACHE = ej.use_compilation_cache(os.environ.get("EHS_JAX_CACHE") or str(ROOT / ".pytest_cache" / "xla"),
+
+
+def _user_cache() -> str:
+    import jaxlib
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "ehs_jax", f"xla-tests-jax{jax.__version__}-jaxlib{jaxlib.__version__}")
+
+
+_CACHE = ej.use_compilation_cache(os.environ.get("EHS_JAX_CACHE") or _user_cache(),
                                   min_compile_time_s=_MIN_COMPILE_S)
 os.environ.update(EHS_JAX_CACHE=_CACHE, JAX_COMPILATION_CACHE_DIR=_CACHE,
                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(_MIN_COMPILE_S),

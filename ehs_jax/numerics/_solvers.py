@@ -114,6 +114,20 @@ class Adaptive:
             solver = eqx.tree_at(lambda s: s.scan_kind, solver, kind, is_leaf=lambda x: x is None)
         return solver
 
+    def fused_tableau(self):
+        """The tableau the fused engine steps with, or None where ``diffeqsolve`` runs.
+
+        The fused engine (``ehs_jax.numerics._erk``) takes an explicit FSAL
+        Runge-Kutta tableau ("tsit5", "dopri5", "dopri8", or such a diffrax
+        solver) and forward-mode or no differentiation; reverse mode
+        ("reverse") and other solvers run under ``diffeqsolve``.
+        """
+        if self.adjoint != "forward":
+            return None
+        from ._erk import tableau_of
+
+        return tableau_of(_diffrax_solver(self.method) if isinstance(self.method, str) else self.method)
+
     def adjoint_object(self):
         import diffrax as dfx
 

@@ -340,7 +340,17 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
 
 
 def run_adaptive(loop, s0, num, *, save_ts: tuple, save_every: int, keep: tuple):
-    """The run's (CaseMetrics, kept trajectories or None) on an :class:`~ehs_jax.Adaptive` solver."""
+    """The run's (CaseMetrics, kept trajectories or None) on an :class:`~ehs_jax.Adaptive` solver.
+
+    Continuous control on an explicit FSAL tableau, not differentiated in
+    reverse mode, runs on the fused engine (:mod:`._fused`); the rest under
+    ``diffeqsolve``.
+    """
     if loop.sampled:
         return run_sampled(loop, s0, num, save_every, keep)
+    tab = num.fused_tableau()
+    if tab is not None:
+        from ._fused import run_fused
+
+        return run_fused(loop, s0, num, tab, save_ts=save_ts, keep=keep)
     return run_continuous(loop, s0, num, save_ts, keep)

@@ -86,6 +86,7 @@ class Static:
     partials: str = "sparse"  # the ARC law's linearization strategy (arc.arc_control)
     save_ts: tuple = ()       # saved times of an adaptive continuous-control run [s]
     plant: str = "paper"      # "paper" (load pressure, (6)) | "two-chamber" (ehs_jax.cylinder)
+    lanes: int = 0            # a batch on the fused engine: runs advanced at once per device, refilled (0: vmap)
 
     @property
     def nx(self) -> int:

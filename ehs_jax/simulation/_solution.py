@@ -41,9 +41,18 @@ class Status(enum.IntFlag):
     the piston having run through the end of its stroke into the dead volume,
     where beta/V_i, hence the loop's stiffness, grows without bound.  The run
     stops as a diverged one (DIVERGED is set too)."""
+    RUNAWAY = 32
+    """The loop left the valve model's validity: the applied current passed
+    ``ehs_jax.simulation.RUNAWAY_CURRENT`` (1 A, beyond any servovalve).
+    This is where the actuator runs into its force limit: the law divides by
+    a flow gain that vanishes there.  The run stops, its metrics describe it
+    up to then, and it counts as failed (not diverged: the loop may have
+    stayed near the reference).  Set by the fused engine (adaptive
+    continuous control, not in reverse mode); the other engines run such a
+    case on."""
 
 
-_FAILED = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)
+_FAILED = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED | Status.RUNAWAY)
 
 
 def diverged(status: ArrayLike) -> Array:
@@ -52,7 +61,7 @@ def diverged(status: ArrayLike) -> Array:
 
 
 def failed(status: ArrayLike) -> Array:
-    """Bool per case: the run did not reach t_final (DIVERGED, MAX_STEPS or STEP_FAILED)."""
+    """Bool per case: the run did not reach t_final (DIVERGED, MAX_STEPS, STEP_FAILED or RUNAWAY)."""
     return (status & _FAILED) != 0
 
 

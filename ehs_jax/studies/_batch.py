@@ -35,7 +35,8 @@ from ..devices import fetch, place, per_device
 from ._grouping import Pilot
 from ..cylinder import CylinderParams, check_cylinder
 from ..params import VALVE_CURRENT_LIMIT
-from ..simulation._loop import PLANTS, Record, Static, Traced, physical_x0
+from ..simulation._loop import PLANTS, Record, Static, Traced, bind, physical_x0
+from ..simulation._refill import run_queue
 from ..controllers._laws import resolve_controller
 from ..simulation import CaseMetrics, Solution, Status
 from ..simulation._problem import prepare
@@ -158,7 +159,10 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
     metrics describe a run cut short) and counted: ``diverged`` (DIVERGED:
     the closed loop), ``max_steps`` and ``step_failed`` (the integrator).
     ``force_limited`` counts cases whose |P_L| reached the stall pressure
-    (:attr:`Status.FORCE_LIMITED`, a saturated actuator, not an unstable loop).  Non-finite
+    (:attr:`Status.FORCE_LIMITED`, a saturated actuator, not an unstable loop),
+    ``runaway`` those stopped there for a current beyond any valve
+    (:attr:`Status.RUNAWAY`, excluded as failed), ``chamber_empty`` those whose
+    cylinder chamber emptied (also DIVERGED).  Non-finite
     statistics are None.
     """
     status = np.asarray(metrics.status)
@@ -167,7 +171,8 @@ def summarize(metrics: CaseMetrics, percentiles=(50, 95, 100)) -> dict:
            for name in CaseMetrics._fields if name != "status"}
     bit = lambda flag: int(np.sum((status & int(flag)) != 0))  # noqa: E731
     out.update(n=int(status.size), diverged=bit(Status.DIVERGED), max_steps=bit(Status.MAX_STEPS),
-               step_failed=bit(Status.STEP_FAILED), force_limited=bit(Status.FORCE_LIMITED))
+               step_failed=bit(Status.STEP_FAILED), force_limited=bit(Status.FORCE_LIMITED), runaway=bit(Status.RUNAWAY),
+               chamber_empty=bit(Status.CHAMBER_EMPTY))
     return out
 
 
@@ -188,8 +193,24 @@ def run_case(static: Static, init_trajectory: bool, traced: Traced, case: Cases)
     return run(static, init_trajectory, case_traced(static, traced, case))
 
 
+def refills(static: Static) -> bool:
+    """Whether a batch of this configuration runs on refilled lanes (:mod:`ehs_jax.simulation._refill`)."""
+    return (static.lanes > 0 and static.solver.adaptive and static.n_sub == 0 and not static.keep
+            and static.solver.fused_tableau() is not None)
+
+
 def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):
-    return jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
+    """(CaseMetrics, kept or None) of every case, in order: refilled lanes where the engine allows, else vmap."""
+    if not refills(static):
+        return jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
+    n = case_count(cases)
+
+    def bind_case(i):
+        case = jax.tree_util.tree_map(lambda a: a[i], cases)
+        loop, s0 = bind(static, case_traced(static, traced, case), init_trajectory)
+        return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
+
+    return run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau()), None
 
 
 def batch_on(static: Static, init_trajectory: bool, mesh: Mesh | None, traced: Traced, cases: Cases):
@@ -209,7 +230,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | 
                   t_settle: float | None = None, u_limit: float | None = None, save_every: int | None = None,
                   save_dt: float | None = None, fields=None, init_trajectory: bool = True,
                   divergence_threshold: float = 1.0, checkpoint: bool = False, check_dt: bool = True,
-                  partials: str = "sparse", stages: str = "scan"):
+                  partials: str = "sparse", stages: str = "scan", lanes: int = 0):
     """Validate a batch run and return (static config, init_trajectory flag, shared traced inputs).
 
     The three are :class:`ehs_jax.internal.Static`, a bool and
@@ -254,7 +275,10 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | 
     numerics = static.solver
     if isinstance(numerics, FixedStep) and not isinstance(solver, FixedStep):  # an object's stages are its own
         numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * static.n_control * max(static.n_sub, 1)))
-    static = dataclasses.replace(static, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics)
+    if not isinstance(lanes, int) or lanes < 0:
+        raise ValueError(f"lanes must be an int >= 0, got {lanes!r}")
+    static = dataclasses.replace(static, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics,
+                                 lanes=lanes)
     return static, init_trajectory, traced
 
 
@@ -338,37 +362,40 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                                   t_settle=t_settle, u_limit=u_limit, save_every=save_every, save_dt=save_dt,
                                   fields=fields, init_trajectory=init_trajectory,
-                                  divergence_threshold=divergence_threshold, stages=stages)
+                                  divergence_threshold=divergence_threshold, stages=stages,
+                                  lanes=(group or Pilot()).lanes)
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), ("cases",))
     shard, replicate = NamedSharding(mesh, PartitionSpec("cases")), NamedSharding(mesh, PartitionSpec())
     placed = place(traced, replicate)  # the programs' copy; traced itself stays process-local
-    index = _chunks(n, chunk_size, len(devices))
     name = controller if isinstance(controller, str) else repr(controller)
+    D = len(devices)
 
     start = time.perf_counter()
+    refilled = refills(static)
     order = None
-    grouped = None
-    if group is not None and static.solver.adaptive and static.n_sub == 0:
-        grouped = _chunks(n, min(chunk_size, group.chunk_size), len(devices))
-    if grouped is not None and len(grouped) > 1:
-        pilot, _ = _run_chunks(group.static(static), init_trajectory, placed, cases, index, shard, None)
+    # lockstep: chunks of similar cases; refilled lanes: a queue per device, hardest first
+    size = chunk_size if refilled or group is None else min(chunk_size, group.chunk_size)
+    few = n <= (D * static.lanes if refilled else size)
+    if group is not None and static.solver.adaptive and static.n_sub == 0 and not few:
+        pilot, _ = _run_chunks(group.static(static), init_trajectory, placed, cases, _chunks(n, chunk_size, D),
+                               shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
-        index = [order[i] for i in grouped]
+    index = [(np.arange(n) if order is None else order)[i] for i in _chunks(n, size, D)]
+    if refilled:  # device d runs every D-th case of a chunk, so that each device's queue is hardest first
+        index = [np.concatenate([c[d::D] for d in range(D)]) for c in index]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
     metrics, record = _run_chunks(static, init_trajectory, placed, cases, index, shard, bar)
     bar.close()
-    if order is not None:
-        back = np.argsort(order)  # the inverse permutation: results in the cases' own order
-        metrics = jax.tree_util.tree_map(lambda a: a[back], metrics)
-        if record is not None:
-            record = jax.tree_util.tree_map(lambda a: a[back], record)
     trajectories = None if record is None else solution(static, traced, metrics, record)
     return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start, order)
 
 
 def _run_chunks(static, init_trajectory, traced, cases, index, shard, bar):
-    """(metrics, record or None) of the cases index[0], index[1], ... concatenated, padding dropped."""
+    """(metrics, record or None) of every case, in the cases' own order, from the chunks of cases index[0], ...
+
+    A case may appear in more than one chunk (the last chunk's padding): each copy runs the same case.
+    """
     pending, done = None, []
     for i in range(len(index) + 1):
         # dispatch chunk i before collecting chunk i - 1, so that the host's
@@ -381,12 +408,18 @@ def _run_chunks(static, init_trajectory, traced, cases, index, shard, bar):
             if bar is not None:
                 bar.update(1)
         pending = launched
-    return _concatenate(done, case_count(cases))
+    return _concatenate(done, np.concatenate(index), case_count(cases))
 
 
-def _concatenate(parts, n):
-    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *[p[0] for p in parts])
+def _concatenate(parts, ids, n):
+    """The chunks' results in case order: row k of their concatenation is case ids[k]."""
+    def gather(*a):
+        rows = np.concatenate(a)
+        out = np.empty((n,) + rows.shape[1:], rows.dtype)
+        out[ids] = rows
+        return out
+
+    metrics = jax.tree_util.tree_map(gather, *[p[0] for p in parts])
     if parts[0][1] is None:
         return metrics, None
-    record = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:n], *[p[1] for p in parts])
-    return metrics, record
+    return metrics, jax.tree_util.tree_map(gather, *[p[1] for p in parts])

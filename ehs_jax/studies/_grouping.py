@@ -30,14 +30,18 @@ class Pilot(NamedTuple):
     fraction: the pilot's horizon as a fraction of the run's, in (0, 1].
     max_steps: the pilot's step budget per case; a case that uses it up
       counts as the hardest.
-    chunk_size: the most cases per chunk once ordered (``run_batch``'s
-      ``chunk_size`` still bounds it, and it is rounded up to a multiple of
-      the device count).
+    chunk_size: the most cases per chunk once ordered, where the batch runs
+      in lockstep (``run_batch``'s ``chunk_size`` still bounds it, and it is
+      rounded up to a multiple of the device count).
+    lanes: runs advanced at once per device where the batch runs on the
+      fused engine (adaptive continuous control, metrics only): each lane
+      takes the next case of the hardest-first queue when its run ends.
     """
 
     fraction: float = 0.05
     max_steps: int = 4000
     chunk_size: int = 128
+    lanes: int = 64
 
     def validate(self) -> Pilot:
         if not (isinstance(self.fraction, (int, float)) and 0 < self.fraction <= 1):
@@ -46,6 +50,8 @@ class Pilot(NamedTuple):
             raise ValueError(f"Pilot.max_steps must be a positive int, got {self.max_steps!r}")
         if not isinstance(self.chunk_size, int) or self.chunk_size < 1:
             raise ValueError(f"Pilot.chunk_size must be a positive int, got {self.chunk_size!r}")
+        if not isinstance(self.lanes, int) or self.lanes < 1:
+            raise ValueError(f"Pilot.lanes must be a positive int, got {self.lanes!r}")
         return self
 
     def static(self, static):

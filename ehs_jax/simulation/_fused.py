@@ -1,0 +1,266 @@
+"""The continuous-control loop on a fused error-controlled step: one loop iteration, one Runge-Kutta step.
+
+The engine of every adaptive continuous-control run that is not
+differentiated in reverse mode (plain runs, ``jvp``/``jacfwd``; reverse mode
+keeps ``diffeqsolve``'s checkpointed adjoint, :mod:`._adaptive`).  A run is a
+:class:`Lane`, advanced by :func:`advance` (the stages, the error norm, the PI
+update, the metrics and the status checks, straight-line code) and
+:func:`refine` (the peak refinement of max |u|).  A single run loops over
+them; a batch (:mod:`._refill`) advances many lanes at once and refills a lane
+whose case has ended with the next case of a queue.
+
+What a step does is what the ``diffeqsolve`` engine does, with the same
+tableau (diffrax's), error norm and PI rule (:mod:`ehs_jax.numerics._erk`):
+
+* the late window [t_settle, t_final] opens at a step boundary (a step that
+  would straddle t_settle ends there); whether a step is late is decided at
+  its start, so the e^2 quadrature channel's indicator is constant on every
+  step;
+* the maxima are taken at the accepted steps' ends, max |u| also at the top
+  of each local peak (the vertex of the parabola through the last three
+  ends, on the cubic Hermite interpolant: one more right-hand side where a
+  peak is found);
+* an accepted step ends the run when the loop diverged (|e| beyond the
+  threshold, a plant state beyond any physical range, an emptied chamber),
+  when it ran away (:attr:`Status.RUNAWAY`: a current beyond
+  :data:`RUNAWAY_CURRENT`, beyond any valve), at t_final, or when the step
+  budget is spent (MAX_STEPS).
+
+Saved points are interpolated on the accepted steps (cubic Hermite), so a
+run's steps, hence its metrics, do not depend on what it saves.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from ..numerics._erk import PIState, Tableau, erk_step, pi_init, pi_update
+from ..plant import PRESSURE_LIMIT_FRACTION
+from ._adaptive import _ABS_U, _E2, _ESCAPE, _NQ, _V4, _Maxima, _closed_loop, _metrics, _scales
+from ._loop import flatten_state
+from ._monitored import _hermite, _vertex_time
+from ._solution import CaseMetrics, Status
+
+__all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics", "run_fused", "saved_records"]
+
+RUNAWAY_CURRENT = 1.0
+"""A current [A] beyond any physical servovalve (33x the benchmark valve's
+rated 30 mA; the controllers' largest on the benchmarks is ~0.07 A).  A run
+that applies more has left the valve model's validity, and it stops there
+(:attr:`Status.RUNAWAY`).  It happens where the actuator runs into its force
+limit: the law divides by the flow gain sqrt(P_s - |P_L|), which vanishes
+there (up to 8e9 A commanded), and the solver would spend its step budget on
+the approach."""
+
+
+class Lane(NamedTuple):
+    """One run on the fused engine (every leaf gains a leading axis in a batch)."""
+
+    t: Array          # () time of the last accepted step's end [s]
+    y: Array          # (N,) loop state and quadrature channels there
+    f: Array          # (N,) d/dt there (FSAL), its e^2 channel for this step's window
+    e: Array          # () tracking error there [m]
+    h: Array          # () next trial step [s]
+    pi: PIState
+    best: _Maxima     # maxima so far
+    tp: Array         # (2,) the last two accepted points, for the peak refinement
+    yp: Array         # (2, N)
+    fp: Array         # (2, N)
+    vp: Array         # (2,) |u| there
+    n_steps: Array    # int32 accepted
+    n_rejected: Array  # int32
+    status: Array     # int32 Status bits
+    done: Array       # bool: the run has ended
+    top: Array        # () the time of a peak found by the last step's advance (refine evaluates it)
+    y_top: Array      # (N,) the interpolated state there
+    peak: Array       # bool: refine has a peak to evaluate
+    save_i: Array     # int32 the next saved point
+    ys: Array | None  # (n_save, N) saved points, or None
+
+
+class _Problem(NamedTuple):
+    """What a step needs beyond the lane: the bound loop and its numerics (closed over, not carried)."""
+
+    loop: object
+    tab: Tableau
+    num: object
+    atol: Array   # (N,) absolute tolerance by component
+    n: int        # loop state size (the error norm's components)
+    nx: int
+    scales: Array
+    save_ts: Array | None
+
+
+def _problem(loop, s0, num, tab: Tableau, save_ts: tuple) -> _Problem:
+    flat0 = flatten_state(s0)
+    n, dtype = flat0.shape[0], flat0.dtype
+    scales = _scales(loop, s0)
+    atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
+    ts = jnp.asarray(save_ts, dtype) if save_ts else None
+    return _Problem(loop, tab, num, atol, n, s0.x.shape[0], scales, ts)
+
+
+def _field(pr: _Problem, late: Array):
+    """f(t, y) -> (dy, record) with the e^2 channel's indicator fixed to ``late`` (the step's)."""
+    static, traced = pr.loop.static, pr.loop.traced
+    t_settle = jnp.where(late, -jnp.inf, jnp.inf).astype(traced.t_settle.dtype)
+    args = traced._replace(t_settle=t_settle)
+    return lambda t, y: _closed_loop(static, t, y, args)
+
+
+def _monitor(pr: _Problem, t, y, f) -> tuple[_Maxima, _Maxima]:
+    loop = pr.loop
+    x = loop.to_physical(y[:pr.nx])
+    e = x[0] - loop.ref(t)[0]
+    values = _Maxima(jnp.abs(e), f[pr.n + _ABS_U], loop.bound_ratio(t, f[pr.n + _V4]), loop.force_ratio(x))
+    on = jnp.asarray(True)
+    return values, _Maxima(t >= loop.traced.t_settle, on, on, on)
+
+
+def _count(best: _Maxima, values: _Maxima, active: _Maxima) -> _Maxima:
+    return jax.tree_util.tree_map(lambda b, v, a: jnp.where(a, jnp.maximum(b, v), b), best, values, active)
+
+
+def _select(pred, a, b):
+    """a where pred (a scalar bool of this lane), else b, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
+
+
+def lane_init(loop, s0, num, tab: Tableau, save_ts: tuple = ()) -> Lane:
+    """The lane of a run from its bound loop and initial state (one right-hand side)."""
+    pr = _problem(loop, s0, num, tab, save_ts)
+    dtype = pr.atol.dtype
+    y0 = jnp.concatenate([flatten_state(s0), jnp.zeros(_NQ, dtype)])
+    t0 = jnp.zeros((), dtype)
+    late = t0 >= loop.traced.t_settle
+    f0, rec0 = _field(pr, late)(t0, y0)
+    values, active = _monitor(pr, t0, y0, f0)
+    best = jax.tree_util.tree_map(lambda v, a: jnp.where(a, v, jnp.zeros_like(v)), values, active)
+    pair = lambda a: jnp.stack([a, a])  # noqa: E731
+    ys, save_i = None, jnp.zeros((), jnp.int32)
+    if pr.save_ts is not None:
+        first = pr.save_ts[0] <= t0
+        ys = jnp.zeros((pr.save_ts.shape[0], y0.shape[0]), dtype).at[0].set(jnp.where(first, y0, 0.0))
+        save_i = first.astype(jnp.int32)
+    zero_i = jnp.zeros((), jnp.int32)
+    h0 = jnp.minimum(jnp.asarray(num.dt0, dtype), float(loop.static.t_final))
+    return Lane(t0, y0, f0, rec0.e, h0, pi_init(dtype), best, pair(t0), pair(y0), pair(f0), pair(values.max_u),
+                zero_i, zero_i, zero_i, jnp.zeros((), bool), t0, y0, jnp.zeros((), bool), save_i, ys)
+
+
+def _save(pr: _Problem, lane: Lane, t0, y0, f0, t1, y1, f1) -> tuple[Array, Array]:
+    """Saved points in (t0, t1] interpolated on the step (cubic Hermite in y, f at its ends)."""
+    ts, n_save = pr.save_ts, pr.save_ts.shape[0]
+
+    def more(c):
+        i, _ = c
+        return (i < n_save) & (ts[jnp.minimum(i, n_save - 1)] <= t1)
+
+    def put(c):
+        i, ys = c
+        return i + 1, ys.at[i].set(_hermite(ts[i], t0, t1, y0, y1, f0, f1))
+
+    i, ys = jax.lax.while_loop(more, put, (lane.save_i, lane.ys))
+    return i, ys
+
+
+def advance(pr: _Problem, lane: Lane) -> Lane:
+    """One trial step of a lane that has not ended (an ended lane comes back unchanged).
+
+    Sets ``lane.peak`` where the accepted step's start is a local peak of
+    |u| whose top :func:`refine` is to evaluate.
+    """
+    loop, num, traced = pr.loop, pr.num, pr.loop.traced
+    n, nx = pr.n, pr.nx
+    t, y = lane.t, lane.y
+    t_final = float(loop.static.t_final)
+    late = t >= traced.t_settle
+    t1 = t + lane.h
+    t1 = jnp.where(late, t1, jnp.minimum(t1, traced.t_settle))  # the window opens at a step end
+    t1 = jnp.minimum(t1, t_final)
+    h = t1 - t
+    # the first stage's e^2 channel belongs to this step's window (the FSAL value, to the last step's)
+    f0 = lane.f.at[n + _E2].set(jnp.where(late, lane.e ** 2, 0.0))
+    y1, y_err, f1, rec1 = erk_step(_field(pr, late), pr.tab, t, y, f0, h)
+    # diffrax's error scale (a NaN trial state falls back to y0) and the norm over the loop state
+    y1_scale = jnp.where(jnp.any(jnp.isnan(y1)), y, y1)
+    scaled = (y_err / (pr.atol + jnp.maximum(jnp.abs(y), jnp.abs(y1_scale)) * num.rtol))[:n]
+    finite = jnp.all(jnp.isfinite(scaled))
+    error = jnp.where(finite, jnp.sqrt(jnp.mean(jnp.where(finite, scaled, 0.0) ** 2)), jnp.inf)
+    accept, h_next, pi = pi_update(jax.lax.stop_gradient(error), h, lane.pi, pcoeff=num.pcoeff, icoeff=num.icoeff,
+                                   error_order=pr.tab.error_order)
+
+    # the accepted point: maxima, the peak test, saved points, the status checks
+    values, active = _monitor(pr, t1, y1, f1)
+    best = _count(lane.best, values, active)
+    (ta, tb), (ya, yb), (fa, fb) = lane.tp, lane.yp, lane.fp
+    is_peak, top = _vertex_time(ta, tb, t1, lane.vp[0], lane.vp[1], values.max_u)
+    top = jnp.where(is_peak, top, t1)
+    y_top = jnp.where(top < tb, _hermite(top, ta, tb, ya, yb, fa, fb), _hermite(top, tb, t1, yb, y1, fb, f1))
+    shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
+    save_i, ys = (lane.save_i, lane.ys) if pr.save_ts is None else _save(pr, lane, t, y, f0, t1, y1, f1)
+    x1 = loop.to_physical(y1[:nx])
+    escaped = jnp.any(jnp.abs(y1[:nx]) > _ESCAPE * pr.scales[:nx])
+    emptied = loop.chamber_empty(y1[:nx])
+    diverged = (jnp.abs(rec1.e) > traced.e_max) | escaped | emptied
+    runaway = ~diverged & (jnp.abs(rec1.u) > RUNAWAY_CURRENT)
+    status = (lane.status | jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(emptied, int(Status.CHAMBER_EMPTY), 0)
+              | jnp.where(runaway, int(Status.RUNAWAY), 0)).astype(jnp.int32)
+    n_steps = lane.n_steps + 1
+    ended = diverged | runaway | (t1 >= t_final)
+    stepped = Lane(t1, y1, f1, rec1.e, h_next, pi, best, shift(lane.tp, t1), shift(lane.yp, y1), shift(lane.fp, f1),
+                   shift(lane.vp, values.max_u), n_steps, lane.n_rejected, status, ended, top, y_top, is_peak, save_i, ys)
+    rejected = lane._replace(h=h_next, pi=pi, n_rejected=lane.n_rejected + 1, peak=jnp.zeros((), bool))
+    new = _select(accept, stepped, rejected)
+    # the step budget counts accepted and rejected steps, as diffrax's max_steps
+    out_of_budget = ~new.done & (new.n_steps + new.n_rejected >= num.max_steps)
+    new = new._replace(done=new.done | out_of_budget,
+                       status=new.status | jnp.where(out_of_budget, int(Status.MAX_STEPS), 0).astype(jnp.int32))
+    return _select(lane.done, lane._replace(peak=jnp.zeros((), bool)), new)
+
+
+def refine(pr: _Problem, lane: Lane) -> Lane:
+    """The maxima at the top of the peak :func:`advance` found (one right-hand side), where ``lane.peak``."""
+    top, y_top = lane.top, lane.y_top
+    f_top, _ = _field(pr, top >= pr.loop.traced.t_settle)(top, y_top)
+    values, active = _monitor(pr, top, y_top, f_top)
+    return lane._replace(best=_select(lane.peak, _count(lane.best, values, active), lane.best),
+                         peak=jnp.zeros((), bool))
+
+
+def lane_metrics(pr: _Problem, lane: Lane, V4_0: Array) -> CaseMetrics:
+    """:class:`CaseMetrics` of an ended lane."""
+    loop = pr.loop
+    x_end = loop.to_physical(lane.y[:pr.nx])
+    final_e = jnp.abs(x_end[0] - loop.ref(lane.t)[0])
+    status = (lane.status | jnp.where(lane.best.max_pressure >= PRESSURE_LIMIT_FRACTION, int(Status.PRESSURE_LIMIT), 0)
+              ).astype(jnp.int32)
+    return _metrics(loop._replace(V4_0=V4_0), lane.y[pr.n:], lane.best, final_e, lane.t, status, lane.n_steps,
+                    lane.n_rejected)
+
+
+def saved_records(pr: _Problem, lane: Lane, keep: tuple) -> dict:
+    """The kept record fields at the saved times (rows past a failed run's end hold its last state)."""
+    static, traced = pr.loop.static, pr.loop.traced
+    after = (pr.save_ts > lane.t)[:, None]
+    ys = jnp.where(after, lane.y[None], lane.ys)
+    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(pr.save_ts, ys)
+    return {f: getattr(rec, f) for f in keep}
+
+
+def run_fused(loop, s0, num, tab: Tableau, *, save_ts: tuple, keep: tuple):
+    """(CaseMetrics, kept trajectories or None) of one continuous-control run on the fused engine."""
+    pr = _problem(loop, s0, num, tab, save_ts if keep else ())
+    lane = lane_init(loop, s0, num, tab, save_ts if keep else ())
+
+    def body(lane):
+        lane = advance(pr, lane)
+        return jax.lax.cond(lane.peak, lambda l: refine(pr, l), lambda l: l, lane)
+
+    lane = jax.lax.while_loop(lambda l: ~l.done, body, lane)
+    metrics = lane_metrics(pr, lane, loop.V4_0)
+    return metrics, (saved_records(pr, lane, keep) if keep else None)
