@@ -29,8 +29,12 @@ from ._solution import CaseMetrics
 __all__ = ["run_queue"]
 
 
-def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) -> CaseMetrics:
-    """(CaseMetrics with leading axis n_cases) of the cases 0, 1, ..., n_cases - 1, in that order of the queue.
+def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) -> tuple[CaseMetrics, jax.Array]:
+    """(CaseMetrics with leading axis n_cases, loop counts) of the cases 0, 1, ..., n_cases - 1, queued in that order.
+
+    The loop counts, int32 (3,), are the iterations of the loop, those that
+    refined a peak and those that refilled a lane: the lanes' efficiency is
+    the cases' steps over iterations x lanes.
 
     bind_case(i) -> (loop, s0): the bound closed loop and initial state of
     case i (a traced int32; gathered inside the loop).  lanes: how many runs
@@ -59,10 +63,10 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
     lanes0, V4_0 = jax.vmap(start)(idx)
     out0 = jax.eval_shape(lambda: jax.vmap(metrics)(idx, lanes0, V4_0))
     out0 = jax.tree_util.tree_map(lambda s: jnp.zeros((n_cases,) + s.shape[1:], s.dtype), out0)
-    carry0 = (lanes0, idx, V4_0, jnp.ones(L, bool), jnp.asarray(L, jnp.int32), out0)
+    carry0 = (lanes0, idx, V4_0, jnp.ones(L, bool), jnp.asarray(L, jnp.int32), out0, jnp.zeros(3, jnp.int32))
 
     def refill(carry):
-        lanes_, idx_, V4_, active, next_i, out = carry
+        lanes_, idx_, V4_, active, next_i, out, counts = carry
         ended = lanes_.done & active
         m = jax.vmap(metrics)(idx_, lanes_, V4_)
         where = jnp.where(ended, idx_, n_cases)  # out of range: dropped
@@ -74,17 +78,21 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
         lanes_ = jax.tree_util.tree_map(lambda a, b: jnp.where(_bcast(takes, a), a, b), fresh, lanes_)
         V4_ = jnp.where(takes, fresh_V4, V4_)
         active = jnp.where(ended, takes, active)
-        return lanes_, new_idx, V4_, active, next_i + jnp.sum(ended).astype(jnp.int32), out
+        counts = counts + jnp.asarray([0, 0, 1], jnp.int32)
+        return lanes_, new_idx, V4_, active, next_i + jnp.sum(ended).astype(jnp.int32), out, counts
 
     def body(carry):
-        lanes_, idx_, V4_, active, next_i, out = carry
+        lanes_, idx_, V4_, active, next_i, out, counts = carry
         lanes_ = jax.vmap(step)(idx_, lanes_)
-        lanes_ = jax.lax.cond(jnp.any(lanes_.peak), lambda l: jax.vmap(peak)(idx_, l), lambda l: l, lanes_)
-        carry = (lanes_, idx_, V4_, active, next_i, out)
+        # the peak refinement's right-hand side, only where a lane found a peak
+        any_peak = jnp.any(lanes_.peak)
+        lanes_ = jax.lax.cond(any_peak, lambda l: jax.vmap(peak)(idx_, l), lambda l: l, lanes_)
+        counts = counts + jnp.stack([jnp.ones((), jnp.int32), any_peak.astype(jnp.int32), jnp.zeros((), jnp.int32)])
+        carry = (lanes_, idx_, V4_, active, next_i, out, counts)
         return jax.lax.cond(jnp.any(lanes_.done & active), refill, lambda c: c, carry)
 
     carry = jax.lax.while_loop(lambda c: jnp.any(c[3]), body, carry0)
-    return carry[-1]
+    return carry[5], carry[6]
 
 
 def _bcast(mask, a):

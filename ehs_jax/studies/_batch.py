@@ -117,8 +117,10 @@ class BatchResult(NamedTuple):
     trajectories: a :class:`~ehs_jax.Solution` with a leading case axis
       (only the requested fields; the others are None), or None.
     controller, scenario: what ran.  wall_s: wall-clock time of the run [s].
-    order: (n,) the case indices in the order they ran (chunk by chunk),
-      when a :class:`~ehs_jax.Pilot` reordered them; else None.
+    order: (n,) the cases hardest first, when a :class:`~ehs_jax.Pilot`
+      ordered them; else None.
+    lane_efficiency: on refilled lanes (the fused engine), the cases' steps
+      over the lane-iterations the devices ran (1: no lane ever idled); else None.
     """
 
     controller: str
@@ -127,6 +129,7 @@ class BatchResult(NamedTuple):
     trajectories: Solution | None
     wall_s: float
     order: np.ndarray | None = None
+    lane_efficiency: float | None = None
 
     @property
     def n(self) -> int:
@@ -200,9 +203,11 @@ def refills(static: Static) -> bool:
 
 
 def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):
-    """(CaseMetrics, kept or None) of every case, in order: refilled lanes where the engine allows, else vmap."""
+    """(CaseMetrics, kept or None, loop counts (1, 3)) of every case, in order: refilled lanes where the
+    engine allows, else vmap (counts 0; see :func:`~ehs_jax.simulation._refill.run_queue`)."""
     if not refills(static):
-        return jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
+        metrics, kept = jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
+        return metrics, kept, jnp.zeros((1, 3), jnp.int32)
     n = case_count(cases)
 
     def bind_case(i):
@@ -210,7 +215,8 @@ def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cas
         loop, s0 = bind(static, case_traced(static, traced, case), init_trajectory)
         return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
 
-    return run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau()), None
+    metrics, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
+    return metrics, None, counts[None]
 
 
 def batch_on(static: Static, init_trajectory: bool, mesh: Mesh | None, traced: Traced, cases: Cases):
@@ -219,7 +225,8 @@ def batch_on(static: Static, init_trajectory: bool, mesh: Mesh | None, traced: T
 
 
 batch_program = jax.jit(batch_on, static_argnums=(0, 1, 2))
-"""The jitted batch program, ``batch_program(static, init_trajectory, mesh, traced, cases) -> (CaseMetrics, kept)``
+"""The jitted batch program, ``batch_program(static, init_trajectory, mesh, traced, cases) -> (CaseMetrics, kept,
+counts)`` (counts: per device, the refilled loop's iterations, peak refinements and refills)
 (static in its first three arguments): ``batch_program.lower(...).compile()`` gives its XLA executable."""
 
 
@@ -378,17 +385,21 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None
     size = chunk_size if refilled or group is None else min(chunk_size, group.chunk_size)
     few = n <= (D * static.lanes if refilled else size)
     if group is not None and static.solver.adaptive and static.n_sub == 0 and not few:
-        pilot, _ = _run_chunks(group.static(static), init_trajectory, placed, cases, _chunks(n, chunk_size, D),
+        pilot, _, _ = _run_chunks(group.static(static), init_trajectory, placed, cases, _chunks(n, chunk_size, D),
                                shard, None)
         order = group.order(pilot.n_steps, pilot.n_rejected)
     index = [(np.arange(n) if order is None else order)[i] for i in _chunks(n, size, D)]
     if refilled:  # device d runs every D-th case of a chunk, so that each device's queue is hardest first
         index = [np.concatenate([c[d::D] for d in range(D)]) for c in index]
     bar = progress_bar(len(index), f"{name} [{scenario.name}]", progress)
-    metrics, record = _run_chunks(static, init_trajectory, placed, cases, index, shard, bar)
+    metrics, record, iterations = _run_chunks(static, init_trajectory, placed, cases, index, shard, bar)
     bar.close()
     trajectories = None if record is None else solution(static, traced, metrics, record)
-    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start, order)
+    efficiency = None
+    if refilled:  # the cases' steps (padding included) over the lanes' iterations, a device's idle time counted
+        steps = sum(int(np.sum(metrics.n_steps[i]) + np.sum(metrics.n_rejected[i])) for i in index)
+        efficiency = steps / max(iterations * min(static.lanes, len(index[0]) // D) * D, 1)
+    return BatchResult(name, scenario, metrics, trajectories, time.perf_counter() - start, order, efficiency)
 
 
 def _run_chunks(static, init_trajectory, traced, cases, index, shard, bar):
@@ -408,7 +419,9 @@ def _run_chunks(static, init_trajectory, traced, cases, index, shard, bar):
             if bar is not None:
                 bar.update(1)
         pending = launched
-    return _concatenate(done, np.concatenate(index), case_count(cases))
+    metrics, record = _concatenate(done, np.concatenate(index), case_count(cases))
+    # the iterations of each chunk's slowest device
+    return metrics, record, int(sum(np.max(p[2][:, 0]) for p in done))
 
 
 def _concatenate(parts, ids, n):
