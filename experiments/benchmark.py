@@ -72,7 +72,7 @@ SIZES = {
     "diffrax": ((1024, 0.05), (64, 0.01)),
     "scipy": ((3, 0.05), (1, 0.005)),
     # the engine comparison: (matched cases, tuning cases, t_final [s])
-    "engine": ((4096, 64, 2.0), (16, 4, 0.01)),
+    "engine": ((1024, 64, 2.0), (16, 4, 0.01)),
 }
 
 
@@ -330,50 +330,73 @@ def peer_scipy(n_cases: int, t_final: float) -> dict:
     return out
 
 
-def _step_stats(m, chunks) -> dict:
-    """Steps per case (mean, max) and lockstep efficiency: mean over chunks of mean/max steps."""
+def _batch_row(res, rk4_wall: float | None = None) -> dict:
+    """Wall time, steps and the split of a batch's time: lane efficiency, cost per lane right-hand side."""
+    m = res.metrics
     total = np.asarray(m.n_steps, np.int64) + np.asarray(m.n_rejected, np.int64)
-    eff = [total[c].mean() / max(total[c].max(), 1) for c in chunks]
-    return {"steps_mean": float(total.mean()), "steps_max": int(total.max()), "lockstep_efficiency": float(np.mean(eff))}
+    row = {"wall_s": res.wall_s, "steps_mean": float(total.mean()), "steps_max": int(total.max()),
+           "n_failed": int(np.sum(m.failed)), "lane_efficiency": res.lane_efficiency,
+           "summary_counts": {k: res.summary()[k] for k in ("diverged", "max_steps", "runaway", "force_limited")}}
+    if rk4_wall is not None:
+        row["speedup_vs_rk4"] = rk4_wall / res.wall_s
+    return row
 
 
-def engine(n_matched: int, n_tuning: int, t_final: float, chunk: int = 1024) -> dict:
-    """The default engine against solver="rk4", dt=2e-5 on the same cases in this process.
+# right-hand sides per step: RK4's 4; Tsit5's 6 after FSAL, and one more where a step refines a peak of |u|
+_RHS_RK4, _RHS_TSIT5 = 4, 6
 
-    The matched robustness batch (default gains, ej.MATCHED) with and without
-    the Pilot grouping, and one tuning step (the loss and its forward- and
-    reverse-mode gradient over n_tuning cases with the committed tuned gains).
-    Each timed call follows a call that compiled it.
+
+def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> dict:
+    """The default engine (fused steps on refilled lanes) against solver="rk4", dt=2e-5, on the same cases.
+
+    Three batches of n_matched cases x t_final: the matched robustness batch at
+    the default gains, and the tuning batch at the campaign's tuned ARC gains;
+    and one forward-mode tuning step (the loss and its gradient over n_tuning
+    tuning cases, tuned gains).  Per batch: wall times, steps, lane
+    efficiency, the cost per lane right-hand side, and the ceiling the step
+    counts allow (RK4's right-hand sides over the engine's, at equal cost per
+    right-hand side and perfect lanes).  Each timed call follows a call that
+    compiled it on the same shapes.
     """
     fixed = dict(solver="rk4", dt=2e-5, stages="unrolled")
-    cases = ej.sample_cases(jax.random.key(0), n_matched)
-    warm = cases.take(np.arange(min(n_matched, 2 * chunk)))
-    out = {"matched": {"cases": n_matched, "t_final": t_final, "chunk": chunk}}
-    for name, kw in (("rk4", fixed), ("default", {}), ("default_ungrouped", dict(group=None))):
-        run = lambda c, kw=kw: ej.run_batch(c, "arc", t_final=t_final, chunk_size=chunk, **kw)  # noqa: E731
-        run(warm)
-        res = run(cases)
-        order = np.arange(n_matched) if res.order is None else res.order
-        chunks = [order[i:i + chunk] for i in range(0, n_matched, chunk)]
-        out["matched"][name] = {"wall_s": res.wall_s, "case_seconds_per_wall_s": n_matched * t_final / res.wall_s,
-                                **_step_stats(res.metrics, chunks), "n_failed": int(np.sum(res.metrics.failed))}
-        print(f"engine, matched {n_matched} x {t_final:g} s, {name}: {res.wall_s:.1f} s, "
-              f"{out['matched'][name]['steps_mean']:.0f} steps mean, lockstep "
-              f"{out['matched'][name]['lockstep_efficiency']:.2f}", flush=True)
-    out["matched"]["speedup_default_vs_rk4"] = out["matched"]["rk4"]["wall_s"] / out["matched"]["default"]["wall_s"]
-    tcases = _sharded(ej.tuning_cases(jax.random.key(11), n_tuning), n_tuning)
-    gains = ej.load_gains(Path(__file__).resolve().parents[1] / "results" / "tune" / "arc_gains.json")
-    out["tuning_step"] = {"cases": n_tuning, "t_final": t_final}
-    for mode in ("forward", "reverse"):
+    tuned = ej.load_gains(Path(__file__).resolve().parents[1] / "results" / "campaign" / "matched" / "arc_gains.json")
+    batches = {"matched": (ej.sample_cases(jax.random.key(0), n_matched), None),
+               "tuning": (ej.tuning_cases(jax.random.key(11), n_matched), tuned)}
+    out = {"t_final": t_final, "cases": n_matched, "lanes_per_device": lanes, "devices": N_DEVICES}
+    for name, (cases, gains) in batches.items():
         row = {}
-        for name, kw in (("rk4", dict(fixed, stages="scan")), ("default", {})):
-            program = ej.loss_program(tcases, "arc", mode, gains=gains, t_final=t_final, **kw)
-            t = timed(lambda: program(program.flat0, tcases), 1)
-            row[name] = {"median_s": t["median_s"], "compile_s": t["compile_s"]}
-        row["speedup_default_vs_rk4"] = row["rk4"]["median_s"] / row["default"]["median_s"]
-        out["tuning_step"][mode] = row
-        print(f"engine, tuning step {mode} ({n_tuning} cases): rk4 {row['rk4']['median_s']:.1f} s, default "
-              f"{row['default']['median_s']:.1f} s ({row['speedup_default_vs_rk4']:.2f}x)", flush=True)
+        for engine_name, kw in (("rk4", fixed), ("default", dict(group=ej.Pilot(lanes=lanes)))):
+            run = lambda kw=kw: ej.run_batch(cases, "arc", gains=gains, t_final=t_final, chunk_size=n_matched, **kw)  # noqa: E731
+            t0 = time.perf_counter()
+            run()
+            compile_and_run = time.perf_counter() - t0
+            res = run()
+            row[engine_name] = _batch_row(res, row["rk4"]["wall_s"] if "rk4" in row else None)
+            row[engine_name]["first_call_s"] = compile_and_run
+        rk4, fused = row["rk4"], row["default"]
+        rhs_rk4 = _RHS_RK4 * rk4["steps_mean"]
+        rhs_fused = _RHS_TSIT5 * fused["steps_mean"]
+        row["ceiling_vs_rk4"] = rhs_rk4 / rhs_fused  # with a lane right-hand side as cheap as RK4's
+        lane_iterations = fused["steps_mean"] * n_matched / max(fused["lane_efficiency"] or 1.0, 1e-12)
+        row["us_per_lane_rhs"] = {
+            "rk4": 1e6 * rk4["wall_s"] * N_DEVICES / (rhs_rk4 * n_matched),
+            "default": 1e6 * fused["wall_s"] * N_DEVICES / (_RHS_TSIT5 * lane_iterations)}
+        out[name] = row
+        print(f"engine, {name} {n_matched} x {t_final:g} s: rk4 {rk4['wall_s']:.1f} s, default {fused['wall_s']:.1f} s "
+              f"({fused['speedup_vs_rk4']:.2f}x; ceiling {row['ceiling_vs_rk4']:.1f}x), steps {fused['steps_mean']:.0f} "
+              f"mean, lanes {fused['lane_efficiency']:.2f}, us per lane-RHS {row['us_per_lane_rhs']['default']:.2f} "
+              f"(rk4 {row['us_per_lane_rhs']['rk4']:.2f})", flush=True)
+    tcases = _sharded(ej.tuning_cases(jax.random.key(11), n_tuning), n_tuning)
+    out["tuning_step"] = {"cases": n_tuning, "t_final": t_final}
+    row = {}
+    for name, kw in (("rk4", dict(fixed, stages="scan")), ("default", {})):
+        program = ej.loss_program(tcases, "arc", "forward", gains=tuned, t_final=t_final, **kw)
+        t = timed(lambda: program(program.flat0, tcases), 1)
+        row[name] = {"median_s": t["median_s"], "compile_s": t["compile_s"]}
+    row["speedup_default_vs_rk4"] = row["rk4"]["median_s"] / row["default"]["median_s"]
+    out["tuning_step"]["forward"] = row
+    print(f"engine, tuning step forward ({n_tuning} cases): rk4 {row['rk4']['median_s']:.1f} s, default "
+          f"{row['default']['median_s']:.1f} s ({row['speedup_default_vs_rk4']:.2f}x)", flush=True)
     return out
 
 

@@ -117,14 +117,18 @@ def _recheck_diverged(cases, res, controller, gains, setup, scenario, t_final, t
 
     A case that used up its step budget at the force limit is not re-run: |P_L| at the stall
     pressure takes u ~ 1/g3 without bound, outside the model (7), where a tighter tolerance only
-    needs more steps.  It is counted in ``force_limited_max_steps``, undecided.
+    needs more steps.  It is counted in ``force_limited_max_steps``, undecided.  Nor is a case
+    stopped as RUNAWAY (a current beyond any valve: the loop, not the integrator, left the model;
+    the reference stops it the same way), counted in ``runaway``.
     """
     status = np.asarray(res.metrics.status)
     failed = np.asarray(res.metrics.failed)
     stuck_at_limit = (_has(status, ej.Status.MAX_STEPS) & _has(status, ej.Status.FORCE_LIMITED)
                       & ~np.asarray(res.metrics.diverged))
-    idx = np.flatnonzero(failed & ~stuck_at_limit)
+    runaway = _has(status, ej.Status.RUNAWAY)
+    idx = np.flatnonzero(failed & ~stuck_at_limit & ~runaway)
     out = {"n": int(failed.sum()), "rechecked": int(idx.size), "force_limited_max_steps": int(stuck_at_limit.sum()),
+           "runaway": int(runaway.sum()),
            "reference": REFERENCE, "still_diverged": 0, "max_steps_at_reference": 0, "cases": idx.tolist()}
     if idx.size:
         again = _at_reference(cases, idx, controller, gains, setup, scenario, t_final, t_settle)

@@ -181,7 +181,8 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     late = t >= traced.t_settle
     t1 = t + lane.h
     t1 = jnp.where(late, t1, jnp.minimum(t1, traced.t_settle))  # the window opens at a step end
-    t1 = jnp.minimum(t1, t_final)
+    # diffrax's clip to the end: a step ending within 1e-10 s of it ends there (no sliver of a last step)
+    t1 = jnp.where(t1 > t_final - (1e-10 if t.dtype == jnp.float64 else 1e-6), t_final, t1)
     h = t1 - t
     # the first stage's e^2 channel belongs to this step's window (the FSAL value, to the last step's)
     f0 = lane.f.at[n + _E2].set(jnp.where(late, lane.e ** 2, 0.0))

@@ -202,21 +202,34 @@ def refills(static: Static) -> bool:
             and static.solver.fused_tableau() is not None)
 
 
-def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):
+def run_cases(static: Static, init_trajectory: bool, inputs, traced_of):
     """(CaseMetrics, kept or None, loop counts (1, 3)) of every case, in order: refilled lanes where the
-    engine allows, else vmap (counts 0; see :func:`~ehs_jax.simulation._refill.run_queue`)."""
+    engine allows, else vmap (counts 0; see :func:`~ehs_jax.simulation._refill.run_queue`).
+
+    inputs: a pytree of per-case leaves (leading axis n); traced_of(one case's
+    inputs) -> (Traced, Cases of that case): what a case runs with.
+    """
     if not refills(static):
-        metrics, kept = jax.vmap(lambda c: run_case(static, init_trajectory, traced, c))(cases)
+        def one(x):
+            traced, case = traced_of(x)
+            return run_case(static, init_trajectory, traced, case)
+
+        metrics, kept = jax.vmap(one)(inputs)
         return metrics, kept, jnp.zeros((1, 3), jnp.int32)
-    n = case_count(cases)
 
     def bind_case(i):
-        case = jax.tree_util.tree_map(lambda a: a[i], cases)
+        traced, case = traced_of(jax.tree_util.tree_map(lambda a: a[i], inputs))
         loop, s0 = bind(static, case_traced(static, traced, case), init_trajectory)
         return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
 
+    n = jax.tree_util.tree_leaves(inputs)[0].shape[0]
     metrics, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
     return metrics, None, counts[None]
+
+
+def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):
+    """:func:`run_cases` of a batch whose cases share ``traced``."""
+    return run_cases(static, init_trajectory, cases, lambda case: (traced, case))
 
 
 def batch_on(static: Static, init_trajectory: bool, mesh: Mesh | None, traced: Traced, cases: Cases):

@@ -41,7 +41,7 @@ class Pilot(NamedTuple):
     fraction: float = 0.05
     max_steps: int = 4000
     chunk_size: int = 128
-    lanes: int = 64
+    lanes: int = 128
 
     def validate(self) -> Pilot:
         if not (isinstance(self.fraction, (int, float)) and 0 < self.fraction <= 1):

@@ -10,7 +10,8 @@ from jax.flatten_util import ravel_pytree
 from jax import Array
 from jax.sharding import Mesh
 
-from ..studies._batch import Scenario, batch_on, counted_current, prepare_batch, run_case
+from ..studies._batch import Scenario, batch_on, counted_current, prepare_batch, run_cases
+from ..studies._grouping import Pilot
 from ..studies._setup import Setup, default_setup
 from ..studies._cases import Cases, case_count
 from ..controllers._laws import resolve_controller
@@ -77,7 +78,7 @@ def _loss_fn(static, init_trajectory, space: GainSpace, loss, mesh, traced, base
     copies = jnp.broadcast_to(flat, (jax.tree_util.tree_leaves(cases)[0].shape[0],) + flat.shape)
 
     def run(d, b, c, f):
-        return jax.vmap(lambda cc, ff: run_case(static, init_trajectory, d._replace(gains=_decode(space, b, ff)), cc)[0])(c, f)
+        return run_cases(static, init_trajectory, (c, f), lambda cf: (d._replace(gains=_decode(space, b, cf[1])), cf[0]))[0]
 
     metrics = per_device(run, mesh, shared=2)(traced, base, cases, copies)
     terms = loss.terms(metrics, gains, base, traced.u_limit)
@@ -246,7 +247,8 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
     static, init_trajectory, traced = prepare_batch(cases, controller, gains=base, setup=setup, scenario=scenario, t_final=t_final,
                                   solver=solver, rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                                   adjoint="reverse" if mode == "reverse" else "forward", t_settle=t_settle,
-                                  u_limit=u_limit, checkpoint=mode == "reverse", check_dt=False, stages=stages)
+                                  u_limit=u_limit, checkpoint=mode == "reverse", check_dt=False, stages=stages,
+                                  lanes=Pilot().lanes)
     flat0, unravel = ravel_pytree(space.encode(base))
     mesh = case_sharding(case_count(cases), devices).mesh
     return LossProgram(static, init_trajectory, space, loss, mode, mesh, traced, base, flat0, unravel)

@@ -1,0 +1,145 @@
+"""The fused engine: its step against diffrax's, its runs against the diffeqsolve engine, refilled lanes, the early stop."""
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ehs_jax as ej
+from ehs_jax.numerics._erk import erk_step, pi_init, pi_update, tableau_of
+
+
+
+def _van_der_pol(t, y, mu=5.0):
+    return jnp.stack([y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]])
+
+
+def _solve_fused(method, y0, t1, rtol, atol, dt0):
+    """A plain adaptive solve on erk_step + pi_update, diffrax's clip to the end included."""
+    tab = tableau_of(method)
+    f = lambda t, y: (_van_der_pol(t, y), None)  # noqa: E731
+
+    def body(c):
+        t, y, fy, h, pi, n_acc, n_rej = c
+        t_next = jnp.minimum(t + h, t1)
+        t_next = jnp.where(t_next > t1 - 1e-10, t1, t_next)
+        hh = t_next - t
+        y1, err, f1, _ = erk_step(f, tab, t, y, fy, hh)
+        scaled = err / (atol + jnp.maximum(jnp.abs(y), jnp.abs(y1)) * rtol)
+        accept, h_next, pi = pi_update(jnp.sqrt(jnp.mean(scaled ** 2)), hh, pi, pcoeff=0.4, icoeff=0.3,
+                                       error_order=tab.error_order)
+        keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
+        return (keep(t_next, t), keep(y1, y), keep(f1, fy), h_next, pi, n_acc + accept.astype(jnp.int32),
+                n_rej + (~accept).astype(jnp.int32))
+
+    zero = jnp.zeros((), jnp.int32)
+    c0 = (jnp.zeros(()), y0, _van_der_pol(0.0, y0), jnp.asarray(dt0), pi_init(jnp.float64), zero, zero)
+    t, y, _, _, _, n_acc, n_rej = jax.lax.while_loop(lambda c: c[0] < t1, body, c0)
+    return y, int(n_acc), int(n_rej)
+
+
+@pytest.mark.parametrize("method", [dfx.Tsit5, dfx.Dopri5, dfx.Dopri8])
+def test_fused_step_is_diffrax_step(method):
+    """The same tableau, error norm and PI rule as diffeqsolve: the same accepted and rejected steps, the same end.
+
+    Catches a wrong stage weight or node, a wrong error weight, a wrong error
+    order or PI exponent, a wrong factor clip after a rejection (each changes
+    the step sequence of this stiff-ish Van der Pol run).
+    """
+    y0 = jnp.asarray([2.0, 0.0])
+    rtol = atol = 1e-7
+    y, n_acc, n_rej = _solve_fused(method, y0, 3.0, rtol, atol, 0.5)
+    sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, y, a: _van_der_pol(t, y)), method(), 0.0, 3.0, 0.5, y0,
+                          stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3),
+                          max_steps=100_000)
+    assert n_rej > 0  # the run exercises the rejection branch
+    assert (n_acc, n_rej) == (int(sol.stats["num_accepted_steps"]), int(sol.stats["num_rejected_steps"]))
+    np.testing.assert_allclose(y, sol.ys[-1], rtol=1e-12, atol=1e-12)
+
+
+def test_tableau_of_other_solvers_is_none():
+    """Implicit and non-Runge-Kutta solvers run under diffeqsolve."""
+    assert tableau_of(dfx.Kvaerno5) is None and tableau_of(dfx.Euler()) is None
+    assert tableau_of(dfx.Tsit5()).name == "tsit5"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return ej.default_setup()
+
+
+def _metrics(setup, adjoint, t_final=0.3):
+    s = setup
+    return ej.simulate(s.plant, s.model, ej.ARCGains(), s.bounds, s.ref, t_final=t_final, theta_hat0=s.theta_hat0,
+                       disturbance=s.disturbance, ts=[t_final], adjoint=adjoint).metrics
+
+
+def test_fused_engine_matches_diffeqsolve_engine(setup):
+    """The default benchmark on the fused engine (adjoint="forward") and under diffeqsolve ("reverse").
+
+    The two step the same tableau under the same PI rule; they differ in how a
+    step meets t_settle (diffrax steps to just before it and restarts just
+    after, so its max_e never samples t_settle itself, where the fused
+    engine's does: on a horizon whose late maximum lies at the window's start
+    the two differ by a step's change of |e|), so their metrics agree to the
+    tolerance, not to round-off.  The 2 s benchmark's late maximum is
+    interior.  Catches a fused engine whose quadrature, late window, maxima
+    or peak refinement differs from the reference engine's.
+    """
+    fused, ref = _metrics(setup, "forward", 2.0), _metrics(setup, "reverse", 2.0)
+    for name in ("rms_e", "max_e", "rms_u", "final_e", "max_V4_ratio", "force_limit_frac"):
+        np.testing.assert_allclose(getattr(fused, name), getattr(ref, name), rtol=1e-5, atol=1e-15, err_msg=name)
+    np.testing.assert_allclose(fused.max_u, ref.max_u, rtol=1e-4)
+    assert int(fused.status) == int(ref.status) == 0
+    assert abs(int(fused.n_steps) - int(ref.n_steps)) <= 0.02 * int(ref.n_steps)
+
+
+@pytest.fixture(scope="module")
+def mixed_cases():
+    """Ten matched cases whose costs differ by far more than 100x: eight sampled (one of them runs away at
+    the force limit after ~19 ms, RUNAWAY), and two copies started 1.5 m off the reference, which diverge at
+    their first step."""
+    cases = ej.sample_cases(jax.random.key(0), 256).take(np.array([183, 213, 0, 1, 2, 3, 4, 5, 6, 7]))
+    x0 = np.asarray(cases.x0).copy()
+    x0[[4, 7], 0] = 1.5
+    return cases._replace(x0=jnp.asarray(x0))
+
+
+def _fields(m):
+    return {name: np.asarray(getattr(m, name)) for name in ej.CaseMetrics._fields}
+
+
+def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
+    """Two lanes work through a queue of ten cases (hardest first) whose costs differ by >100x; each case's
+    metrics are those it has when run alone.
+
+    Catches a refill that scatters a lane's metrics to the wrong case, gathers the wrong case's inputs, keeps
+    a finished lane's state (or step size, or controller state, or maxima) in its next case, or drops a case.
+    """
+    one_device = jax.devices()[:1]
+    batch = ej.run_batch(mixed_cases, "arc", t_final=0.05, devices=one_device, group=ej.Pilot(lanes=2))
+    steps = batch.metrics.n_steps + batch.metrics.n_rejected
+    assert steps.max() > 100 * steps.min()  # the premise: the lanes' cases end far apart
+    assert batch.order is not None and batch.lane_efficiency > 0.5
+    alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device)
+             for i in range(mixed_cases.n)]
+    for i, single in enumerate(alone):
+        got, want = _fields(batch.metrics), _fields(single.metrics)
+        for name in want:
+            np.testing.assert_allclose(got[name][i], want[name][0], rtol=1e-9, atol=0, err_msg=f"case {i}, {name}")
+    status = batch.metrics.status
+    assert (status[[4, 7]] & int(ej.Status.DIVERGED)).all() and steps[4] <= 2 and steps[7] <= 2
+
+
+def test_runaway_case_stops_flagged(mixed_cases):
+    """A case that runs into the force limit (the law's current to 5e5 A) stops at 1 A, flagged RUNAWAY, in a
+    bounded number of steps; summaries count it, and exclude it as failed.  Catches an early stop that never
+    fires (the case would take ~20,000 steps to its force limit), fires on a good case, or is not counted."""
+    res = ej.run_batch(mixed_cases.take(np.array([0, 1])), "arc", t_final=0.05, devices=jax.devices()[:1])
+    m = res.metrics
+    assert m.status[0] & int(ej.Status.RUNAWAY) and not m.status[0] & int(ej.Status.DIVERGED)
+    assert m.failed[0] and m.t_end[0] < 0.05 and 1.0 < m.max_u[0] < 10.0
+    assert m.n_steps[0] + m.n_rejected[0] < 5000
+    assert m.status[1] == 0 and m.t_end[1] == 0.05
+    assert res.summary()["runaway"] == 1 and res.summary()["rms_e"]["max"] == pytest.approx(float(m.rms_e[1]))
