@@ -105,10 +105,11 @@ def test_a_step_budget_is_its_own_status_and_divergence_another():
 
 def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
     cases = ej.sample_cases(jax.random.key(9), 3)
-    # the Pilot orders the cases by their step counts over its 5 % of the horizon, then runs them in
-    # its own smaller chunks (two here, under run_batch's default of 1024)
-    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, group=ej.Pilot(chunk_size=2))
-    assert sorted(res.order.tolist()) == [0, 1, 2]
+    # the Pilot orders the cases by their step counts over its 5 % of the horizon, and the fused engine's
+    # lanes (one per device here, fewer than the cases) take them from that queue, hardest first; simulate
+    # runs each case on the diffeqsolve engine (reverse mode), so this also compares the two engines
+    res = ej.run_batch(cases, "arc", t_final=T, t_settle=SETTLE, group=ej.Pilot(chunk_size=2, lanes=1))
+    assert sorted(res.order.tolist()) == [0, 1, 2] and 0 < res.lane_efficiency <= 1
     b = BENCH
 
     def one(case):
@@ -128,6 +129,8 @@ def test_vmap_simulate_equals_run_batch_grouped_by_a_pilot():
         ej.run_batch(cases, "arc", t_final=T, chunk_size=2, group=ej.Pilot(fraction=0.0))
     with pytest.raises(ValueError, match="Pilot.chunk_size"):
         ej.run_batch(cases, "arc", t_final=T, group=ej.Pilot(chunk_size=0))
+    with pytest.raises(ValueError, match="Pilot.lanes"):
+        ej.run_batch(cases, "arc", t_final=T, group=ej.Pilot(lanes=0))
 
 
 def test_sampled_data_control_integrates_the_plant_adaptively_between_instants():

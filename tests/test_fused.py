@@ -112,7 +112,7 @@ def _fields(m):
 
 def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     """Two lanes work through a queue of ten cases (hardest first) whose costs differ by >100x; each case's
-    metrics are those it has when run alone.
+    metrics are those it has when run alone (its steps exactly, its metrics to round-off).
 
     Catches a refill that scatters a lane's metrics to the wrong case, gathers the wrong case's inputs, keeps
     a finished lane's state (or step size, or controller state, or maxima) in its next case, or drops a case.
@@ -124,10 +124,14 @@ def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     assert batch.order is not None and batch.lane_efficiency > 0.5
     alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device)
              for i in range(mixed_cases.n)]
+    # equal steps, and metrics equal to round-off as amplified by the loop: the runaway case's state is
+    # ill-conditioned near the force limit (final_e 7e-8 apart, measured); a wrong case is off by O(1)
     for i, single in enumerate(alone):
         got, want = _fields(batch.metrics), _fields(single.metrics)
+        assert (got["n_steps"][i], got["n_rejected"][i], got["status"][i]) == (
+            want["n_steps"][0], want["n_rejected"][0], want["status"][0]), f"case {i}"
         for name in want:
-            np.testing.assert_allclose(got[name][i], want[name][0], rtol=1e-9, atol=0, err_msg=f"case {i}, {name}")
+            np.testing.assert_allclose(got[name][i], want[name][0], rtol=1e-6, atol=0, err_msg=f"case {i}, {name}")
     status = batch.metrics.status
     assert (status[[4, 7]] & int(ej.Status.DIVERGED)).all() and steps[4] <= 2 and steps[7] <= 2
 
