@@ -124,14 +124,16 @@ def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     assert batch.order is not None and batch.lane_efficiency > 0.5
     alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device)
              for i in range(mixed_cases.n)]
-    # equal steps, and metrics equal to round-off as amplified by the loop: the runaway case's state is
-    # ill-conditioned near the force limit (final_e 7e-8 apart, measured); a wrong case is off by O(1)
+    # equal steps, and metrics equal to round-off as the loop amplifies it: 1e-6, and 1e-4 for the runaway
+    # case, whose current at its stop (1.09 A, the law dividing by a vanishing flow gain) is ill-conditioned
+    # (measured 4e-6 apart; final_e 7e-8); a wrong case's metrics are off by O(1)
     for i, single in enumerate(alone):
         got, want = _fields(batch.metrics), _fields(single.metrics)
         assert (got["n_steps"][i], got["n_rejected"][i], got["status"][i]) == (
             want["n_steps"][0], want["n_rejected"][0], want["status"][0]), f"case {i}"
+        rtol = 1e-4 if want["status"][0] & int(ej.Status.RUNAWAY) else 1e-6
         for name in want:
-            np.testing.assert_allclose(got[name][i], want[name][0], rtol=1e-6, atol=0, err_msg=f"case {i}, {name}")
+            np.testing.assert_allclose(got[name][i], want[name][0], rtol=rtol, atol=0, err_msg=f"case {i}, {name}")
     status = batch.metrics.status
     assert (status[[4, 7]] & int(ej.Status.DIVERGED)).all() and steps[4] <= 2 and steps[7] <= 2
 
