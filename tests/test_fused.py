@@ -149,3 +149,31 @@ def test_runaway_case_stops_flagged(mixed_cases):
     assert m.n_steps[0] + m.n_rejected[0] < 5000
     assert m.status[1] == 0 and m.t_end[1] == 0.05
     assert res.summary()["runaway"] == 1 and res.summary()["rms_e"]["max"] == pytest.approx(float(m.rms_e[1]))
+
+
+def test_fused_run_budget_divergence_and_saved_points(setup):
+    """One run on the fused engine (simulate, adjoint="forward"): the step budget counts accepted and rejected
+    steps (MAX_STEPS, not DIVERGED); a threshold crossed within it is DIVERGED; the saved points,
+    interpolated on the accepted steps, agree with the diffeqsolve engine's (its own interpolant) to the
+    tolerance.  Catches a budget that never ends a run, a divergence reported as the integrator's, and
+    saved rows at the wrong time or interpolated between the wrong points."""
+    s = setup
+    ts = np.linspace(0.0, 0.2, 9)
+
+    def sim(adjoint, **kw):
+        return ej.simulate(s.plant, s.model, ej.ARCGains(), s.bounds, s.ref, t_final=0.2, theta_hat0=s.theta_hat0,
+                           disturbance=s.disturbance, ts=ts, adjoint=adjoint, **kw)
+
+    short = sim("forward", max_steps=20)
+    m = short.metrics
+    assert int(m.status) == int(ej.Status.MAX_STEPS) and bool(m.failed) and not bool(m.diverged)
+    assert 0 < float(m.t_end) < 0.2 and int(m.n_steps) + int(m.n_rejected) == 20
+    tight = sim("forward", max_steps=20, divergence_threshold=1e-4)
+    assert int(tight.status) & int(ej.Status.DIVERGED) and not int(tight.status) & int(ej.Status.MAX_STEPS)
+    fused, ref = sim("forward"), sim("reverse")
+    assert int(fused.status) == 0
+    # the tolerance: atol = 1e-6 in units of each component's scale (ej.STATE_SCALES: x_L 1 cm, v 0.1 m/s,
+    # P_L 1 MPa; x_v's, 10 um, through Q_L's); a row 25 ms off is ~1e-3 m off
+    for k, scale in enumerate((1e-2, 1e-1, 1e6, 1e-5)):
+        np.testing.assert_allclose(fused.x[:, k], ref.x[:, k], rtol=1e-5, atol=1e-6 * scale, err_msg=f"x[{k}]")
+    np.testing.assert_allclose(fused.e, ref.e, rtol=0, atol=1e-8)
