@@ -112,7 +112,7 @@ def _fields(m):
 
 def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     """Two lanes work through a queue of ten cases (hardest first) whose costs differ by >100x; each case's
-    metrics are those it has when run alone (its steps exactly, its metrics to round-off).
+    metrics are those it has when run alone (to the solver's tolerance).
 
     Catches a refill that scatters a lane's metrics to the wrong case, gathers the wrong case's inputs, keeps
     a finished lane's state (or step size, or controller state, or maxima) in its next case, or drops a case.
@@ -124,16 +124,23 @@ def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     assert batch.order is not None and batch.lane_efficiency > 0.5
     alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device)
              for i in range(mixed_cases.n)]
-    # equal steps, and metrics equal to round-off as the loop amplifies it: 1e-6, and 1e-4 for the runaway
-    # case, whose current at its stop (1.09 A, the law dividing by a vanishing flow gain) is ill-conditioned
-    # (measured 4e-6 apart; final_e 7e-8); a wrong case's metrics are off by O(1)
+    # the same outcome, and metrics equal to the solver's tolerance: the batch and the single run are two
+    # compiled programs, whose last-bit differences can flip a step's acceptance (measured: one run gave
+    # every case its steps exactly, another gave case 2 196 accepted steps against 203); the runaway case's
+    # current at its stop (1.09 A, the law dividing by a vanishing flow gain) is ill-conditioned (4e-6 apart
+    # with equal steps).  A wrong case's metrics are off by O(1).
     for i, single in enumerate(alone):
         got, want = _fields(batch.metrics), _fields(single.metrics)
-        assert (got["n_steps"][i], got["n_rejected"][i], got["status"][i]) == (
-            want["n_steps"][0], want["n_rejected"][0], want["status"][0]), f"case {i}"
-        rtol = 1e-4 if want["status"][0] & int(ej.Status.RUNAWAY) else 1e-6
-        for name in want:
-            np.testing.assert_allclose(got[name][i], want[name][0], rtol=rtol, atol=0, err_msg=f"case {i}, {name}")
+        assert got["status"][i] == want["status"][0], f"case {i}"
+        assert abs(int(got["n_steps"][i]) - int(want["n_steps"][0])) <= 0.05 * int(want["n_steps"][0]) + 2
+        # measured where the steps part: rms_e <= 1e-7; max_u 1.2e-4, max_V4_ratio 2.5e-5, max_e 3e-6 (the
+        # design notes' figure for sampled maxima across programs is ~3e-3); rms_u 2.6e-4, its quadrature
+        # being outside the error norm across u's jump where Q_L changes sign under load (docs/engine.md)
+        scale = 10.0 if want["status"][0] & int(ej.Status.RUNAWAY) else 1.0
+        for name, rtol in (("rms_e", 1e-6), ("rms_u", 1e-3), ("t_end", 1e-6), ("max_e", 3e-3), ("final_e", 3e-3),
+                           ("max_u", 3e-3), ("max_V4_ratio", 3e-3), ("max_pressure", 3e-3)):
+            np.testing.assert_allclose(got[name][i], want[name][0], rtol=scale * rtol, atol=0,
+                                       err_msg=f"case {i}, {name}")
     status = batch.metrics.status
     assert (status[[4, 7]] & int(ej.Status.DIVERGED)).all() and steps[4] <= 2 and steps[7] <= 2
 
