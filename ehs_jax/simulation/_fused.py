@@ -204,7 +204,6 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     y_top = jnp.where(top < tb, _hermite(top, ta, tb, ya, yb, fa, fb), _hermite(top, tb, t1, yb, y1, fb, f1))
     shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
     save_i, ys = (lane.save_i, lane.ys) if pr.save_ts is None else _save(pr, lane, t, y, f0, t1, y1, f1)
-    x1 = loop.to_physical(y1[:nx])
     escaped = jnp.any(jnp.abs(y1[:nx]) > _ESCAPE * pr.scales[:nx])
     emptied = loop.chamber_empty(y1[:nx])
     diverged = (jnp.abs(rec1.e) > traced.e_max) | escaped | emptied
