@@ -352,6 +352,8 @@ def test_worst_case_search_ascends_stays_in_the_box_and_has_exact_gradients():
     json.dumps(w.as_dict(), allow_nan=False)
     with pytest.raises(ValueError, match="variants of one law"):
         ej.worst_case_search(key, ["arc", "pid"], t_final=T_FINAL)
+    with pytest.raises(ValueError, match="learning_rate must be a finite number > 0"):
+        ej.worst_case_search(key, "arc", t_final=T_FINAL, learning_rate=-0.05)
 
 
 def test_worst_case_ratio_to_a_diverged_random_sample_is_no_number():

@@ -15,7 +15,7 @@ def _van_der_pol(t, y, mu=5.0):
     return jnp.stack([y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]])
 
 
-def _solve_fused(method, y0, t1, rtol, atol, dt0):
+def _solve_fused(method, y0, t1, rtol, atol, dt0, stages="unrolled"):
     """A plain adaptive solve on erk_step + pi_update, diffrax's clip to the end included."""
     tab = tableau_of(method)
     f = lambda t, y: (_van_der_pol(t, y), None)  # noqa: E731
@@ -25,7 +25,7 @@ def _solve_fused(method, y0, t1, rtol, atol, dt0):
         t_next = jnp.minimum(t + h, t1)
         t_next = jnp.where(t_next > t1 - 1e-10, t1, t_next)
         hh = t_next - t
-        y1, err, f1, _ = erk_step(f, tab, t, y, fy, hh)
+        y1, err, f1, _ = erk_step(f, tab, t, y, fy, hh, stages=stages)
         scaled = err / (atol + jnp.maximum(jnp.abs(y), jnp.abs(y1)) * rtol)
         accept, h_next, pi = pi_update(jnp.sqrt(jnp.mean(scaled ** 2)), hh, pi, pcoeff=0.4, icoeff=0.3,
                                        error_order=tab.error_order)
@@ -39,17 +39,19 @@ def _solve_fused(method, y0, t1, rtol, atol, dt0):
     return y, int(n_acc), int(n_rej)
 
 
+@pytest.mark.parametrize("stages", ["unrolled", "scan"])
 @pytest.mark.parametrize("method", [dfx.Tsit5, dfx.Dopri5, dfx.Dopri8])
-def test_fused_step_is_diffrax_step(method):
+def test_fused_step_is_diffrax_step(method, stages):
     """The same tableau, error norm and PI rule as diffeqsolve: the same accepted and rejected steps, the same end.
 
     Catches a wrong stage weight or node, a wrong error weight, a wrong error
     order or PI exponent, a wrong factor clip after a rejection (each changes
-    the step sequence of this stiff-ish Van der Pol run).
+    the step sequence of this stiff-ish Van der Pol run), in either stage layout
+    (the scan's padded rows included).
     """
     y0 = jnp.asarray([2.0, 0.0])
     rtol = atol = 1e-7
-    y, n_acc, n_rej = _solve_fused(method, y0, 3.0, rtol, atol, 0.5)
+    y, n_acc, n_rej = _solve_fused(method, y0, 3.0, rtol, atol, 0.5, stages)
     sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, y, a: _van_der_pol(t, y)), method(), 0.0, 3.0, 0.5, y0,
                           stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol, pcoeff=0.4, icoeff=0.3),
                           max_steps=100_000)

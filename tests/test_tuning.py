@@ -130,6 +130,12 @@ def test_tune_reduces_the_loss_and_never_returns_nan_gains():
     assert decayed.loss[1] == pytest.approx(res.loss[1], rel=1e-12) and decayed.loss[2] != res.loss[2]
     with pytest.raises(ValueError, match="lr_decay"):
         ej.tune(jax.random.key(7), lr_decay=0.0)
+    # a rate <= 0 ascends the loss (or stands still): refused before anything compiles
+    for bad in (-1.0, 0.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="learning_rate must be a finite number > 0"):
+            ej.tune(jax.random.key(7), learning_rate=bad)
+    with pytest.raises(ValueError, match="clip_norm must be a finite number > 0"):
+        ej.tune(jax.random.key(7), clip_norm=-1.0)
 
 
 def test_resume_continues_an_interrupted_run_exactly(tmp_path):
@@ -163,6 +169,13 @@ def test_gains_json_roundtrip(tmp_path, gains):
     assert isinstance(pid, ej.PIDGains) and float(pid.kp) == 0.3
     with pytest.raises(ValueError, match="not a mapping"):
         ej.gains_from_dict({"kp": 1.0, "nonsense": 2.0})
+    # a corrupt or foreign file: a ValueError that names the file
+    for name, text in (("cut.json", '{"type": "ARCGains", "gains": {"k'), ("list.json", "[1, 2]"),
+                       ("other.json", '{"kp": "fast"}'), ("bytes.json", None)):
+        path = tmp_path / name
+        path.write_bytes(b"\xff\xfe\x00" if text is None else text.encode())
+        with pytest.raises(ValueError, match=f"{name}: not a gains file"):
+            ej.load_gains(path)
 
 
 def test_heldout_summary_counts_diverged_cases():

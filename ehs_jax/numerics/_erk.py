@@ -6,7 +6,9 @@ nested loop is a loop over the whole batch, and its fixed cost per iteration
 dominates a right-hand side as small as this loop's.  Here the same step is
 written out: the stages are unrolled Python (the tableau is static), the
 error norm and the step-size update are a few scalar operations, so one
-iteration of an engine's ``while_loop`` is one fused step.
+iteration of an engine's ``while_loop`` is one fused step.  The stages
+may also run as a ``lax.scan`` over the tableau's rows (:func:`erk_step`'s
+``stages``): the law then appears once in the program, for a shorter compile.
 
 The tableaus are diffrax's own (:func:`tableau_of`), and :func:`pi_update`
 is diffrax's ``PIDController`` rule term for term, so without jump times or
@@ -76,13 +78,21 @@ def _combine(weights, ks):
     return total
 
 
-def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Array):
+def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Array, stages: str = "unrolled"):
     """One step of y' = f(t, y) from (t0, y0) with f0 = f(t0, y0) (FSAL).
 
     ``f(t, y) -> (dy, aux)``.  Returns (y1, y_error, f1, aux1) with f1, aux1
     at (t0 + h, y1), the last stage (the tableau is FSAL and SSAL, so y1 is
     that stage's state and f1 is the next step's first stage).
+
+    stages: "unrolled" writes the stages out (XLA fuses across them: the
+    fastest step), "scan" evaluates them in a ``lax.scan`` over the tableau's
+    rows, so ``f`` appears once in the program (a several times shorter
+    compile, for a loop of s - 1 iterations per step).  The two sum the
+    stages in different orders, so they agree to round-off.
     """
+    if stages == "scan":
+        return _erk_scan(f, tab, t0, y0, f0, h)
     ks, yi, aux = [f0], y0, None
     for ci, row in zip(tab.c, tab.a):
         yi = y0 + h * _combine(row, ks)
@@ -91,6 +101,26 @@ def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Arra
     # SSAL: the last stage's state (its row of a is b) is the solution
     y_error = h * _combine(tab.b_error, ks)
     return yi, y_error, ks[-1], aux
+
+
+def _erk_scan(f, tab: Tableau, t0, y0, f0, h):
+    s, dtype = len(tab.b), y0.dtype
+    rows = np.zeros((s - 1, s))
+    for i, row in enumerate(tab.a):
+        rows[i, :len(row)] = row
+    # the stages so far, stacked; a stage's row weights only the filled ones (the rest are 0 * 0)
+    ks0 = jnp.zeros((s,) + f0.shape, f0.dtype).at[0].set(f0)
+
+    def stage(ks, x):
+        i, ci, row = x
+        yi = y0 + h * jnp.tensordot(row, ks, axes=1)
+        ki, aux = f(t0 + ci * h, yi)
+        return ks.at[i + 1].set(ki), (yi, aux)
+
+    xs = (jnp.arange(s - 1), jnp.asarray(tab.c, dtype), jnp.asarray(rows, dtype))
+    ks, (ys, auxes) = jax.lax.scan(stage, ks0, xs)
+    y_error = h * jnp.tensordot(jnp.asarray(tab.b_error, dtype), ks, axes=1)
+    return ys[-1], y_error, ks[-1], jax.tree_util.tree_map(lambda a: a[-1], auxes)
 
 
 class PIState(NamedTuple):

@@ -83,6 +83,10 @@ class Adaptive:
       sampled-data control each control interval gets its share.
     pcoeff, icoeff: the step-size controller's PI coefficients.
     adjoint: :data:`ADJOINTS`.
+    stages: the fused engine's stage layout (:data:`STAGES`): "scan"
+      (default: the law appears once in the program, a ~4x shorter compile)
+      or "unrolled" (XLA fuses across the stages: a few per cent faster per
+      step).  ``diffeqsolve`` lays out its own.
     """
 
     method: Any = DEFAULT_SOLVER
@@ -93,6 +97,7 @@ class Adaptive:
     pcoeff: float = 0.4
     icoeff: float = 0.3
     adjoint: str = "reverse"
+    stages: str = "scan"
 
     adaptive = True
 
@@ -182,7 +187,10 @@ def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, 
         first = None if solver.dt0 == DEFAULT_DT0 else solver.dt0
         resolved = resolve_solver(solver.method, rtol=solver.rtol, atol=solver.atol, dt=first,
                                   max_steps=solver.max_steps, t_final=t_final, adjoint=adjoint, control_dt=control_dt)
-        return dataclasses.replace(resolved, pcoeff=float(solver.pcoeff), icoeff=float(solver.icoeff))
+        if solver.stages not in STAGES:
+            raise ValueError(f"Adaptive.stages must be one of {STAGES}, got {solver.stages!r}")
+        return dataclasses.replace(resolved, pcoeff=float(solver.pcoeff), icoeff=float(solver.icoeff),
+                                   stages=solver.stages)
     if isinstance(solver, str):
         name = solver.lower()
         if name not in SOLVERS:
@@ -215,4 +223,5 @@ def resolve_solver(solver: Any = DEFAULT_SOLVER, *, rtol: float = DEFAULT_RTOL, 
             raise ValueError(f"max_steps = {max_steps} cannot cover {where} ({span:g} s) at the initial step "
                              f"dt = {dt0:g} s ({budget} steps of it reach {budget * first:g} s); raise max_steps "
                              "or dt")
-    return Adaptive(name, rtol, atol, DEFAULT_DT0 if dt is None else dt0, int(max_steps), adjoint=adjoint)
+    return Adaptive(name, rtol, atol, DEFAULT_DT0 if dt is None else dt0, int(max_steps), adjoint=adjoint,
+                    stages=stages)

@@ -74,9 +74,9 @@ class _Maxima(NamedTuple):
     max_pressure: Array  # |P_L| / P_stall
 
 
-def _scales(loop, s0) -> Array:
+def _scales(loop) -> Array:
     """(n,) typical magnitudes of the raveled loop state (see :data:`STATE_SCALES`)."""
-    sc, dtype = STATE_SCALES, s0.xi.dtype
+    sc, dtype = STATE_SCALES, loop.traced.x0.dtype
     pressures = [sc["P_L"]] * (2 if loop.static.plant == "two-chamber" else 1)  # P_L, or P1 and P2
     x = [sc["x_L"], sc["v"], *pressures] + ([sc["x_v"], sc["x_v'"], sc["x_v''"]] if loop.static.valve == "full"
                                             else [sc["Q_L"]])
@@ -183,7 +183,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
         on = jnp.asarray(True)
         return values, _Maxima(t >= traced.t_settle, on, on, on)
 
-    scales = _scales(loop, s0)
+    scales = _scales(loop)
 
     def diverging(t, y, args, **kwargs):
         # or the plant's state escapes: an unstable fast mode (the valve) can run away
@@ -241,7 +241,7 @@ def run_sampled(loop, s0, num, save_every: int, keep: tuple):
     n_control, Ts = static.n_control, loop.control_dt
     nx = s0.x.shape[0]
     budget = max(num.max_steps // n_control, 1)
-    atol = num.atol * jnp.concatenate([_scales(loop, s0)[:nx], jnp.ones(2, dtype)])
+    atol = num.atol * jnp.concatenate([_scales(loop)[:nx], jnp.ones(2, dtype)])
     solver, adjoint = num.solver(), num.adjoint_object()
     dt0 = min(num.dt0, Ts)
     failed_bits = int(Status.DIVERGED | Status.MAX_STEPS | Status.STEP_FAILED)

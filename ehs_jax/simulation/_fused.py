@@ -95,13 +95,13 @@ class _Problem(NamedTuple):
     save_ts: Array | None
 
 
-def _problem(loop, s0, num, tab: Tableau, save_ts: tuple) -> _Problem:
-    flat0 = flatten_state(s0)
-    n, dtype = flat0.shape[0], flat0.dtype
-    scales = _scales(loop, s0)
+def _problem(loop, num, tab: Tableau, save_ts: tuple = ()) -> _Problem:
+    """What :func:`advance` needs of a bound loop (one per configuration; a batch builds one per lane)."""
+    nx, dtype = loop.static.nx, loop.traced.x0.dtype
+    scales = _scales(loop)
     atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
     ts = jnp.asarray(save_ts, dtype) if save_ts else None
-    return _Problem(loop, tab, num, atol, n, s0.x.shape[0], scales, ts)
+    return _Problem(loop, tab, num, atol, scales.shape[0], nx, scales, ts)
 
 
 def _field(pr: _Problem, late: Array):
@@ -130,9 +130,9 @@ def _select(pred, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
-def lane_init(loop, s0, num, tab: Tableau, save_ts: tuple = ()) -> Lane:
-    """The lane of a run from its bound loop and initial state (one right-hand side)."""
-    pr = _problem(loop, s0, num, tab, save_ts)
+def lane_init(pr: _Problem, s0) -> Lane:
+    """The lane of a run from its problem and initial loop state (one right-hand side)."""
+    loop, num = pr.loop, pr.num
     dtype = pr.atol.dtype
     y0 = jnp.concatenate([flatten_state(s0), jnp.zeros(_NQ, dtype)])
     t0 = jnp.zeros((), dtype)
@@ -186,7 +186,7 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     h = t1 - t
     # the first stage's e^2 channel belongs to this step's window (the FSAL value, to the last step's)
     f0 = lane.f.at[n + _E2].set(jnp.where(late, lane.e ** 2, 0.0))
-    y1, y_err, f1, rec1 = erk_step(_field(pr, late), pr.tab, t, y, f0, h)
+    y1, y_err, f1, rec1 = erk_step(_field(pr, late), pr.tab, t, y, f0, h, stages=num.stages)
     # diffrax's error scale (a NaN trial state falls back to y0) and the norm over the loop state
     y1_scale = jnp.where(jnp.any(jnp.isnan(y1)), y, y1)
     scaled = (y_err / (pr.atol + jnp.maximum(jnp.abs(y), jnp.abs(y1_scale)) * num.rtol))[:n]
@@ -232,14 +232,14 @@ def refine(pr: _Problem, lane: Lane) -> Lane:
                          peak=jnp.zeros((), bool))
 
 
-def lane_metrics(pr: _Problem, lane: Lane, V4_0: Array) -> CaseMetrics:
+def lane_metrics(pr: _Problem, lane: Lane) -> CaseMetrics:
     """:class:`CaseMetrics` of an ended lane."""
     loop = pr.loop
     x_end = loop.to_physical(lane.y[:pr.nx])
     final_e = jnp.abs(x_end[0] - loop.ref(lane.t)[0])
     status = (lane.status | jnp.where(lane.best.max_pressure >= PRESSURE_LIMIT_FRACTION, int(Status.PRESSURE_LIMIT), 0)
               ).astype(jnp.int32)
-    return _metrics(loop._replace(V4_0=V4_0), lane.y[pr.n:], lane.best, final_e, lane.t, status, lane.n_steps,
+    return _metrics(loop, lane.y[pr.n:], lane.best, final_e, lane.t, status, lane.n_steps,
                     lane.n_rejected)
 
 
@@ -254,13 +254,13 @@ def saved_records(pr: _Problem, lane: Lane, keep: tuple) -> dict:
 
 def run_fused(loop, s0, num, tab: Tableau, *, save_ts: tuple, keep: tuple):
     """(CaseMetrics, kept trajectories or None) of one continuous-control run on the fused engine."""
-    pr = _problem(loop, s0, num, tab, save_ts if keep else ())
-    lane = lane_init(loop, s0, num, tab, save_ts if keep else ())
+    pr = _problem(loop, num, tab, save_ts if keep else ())
+    lane = lane_init(pr, s0)
 
     def body(lane):
         lane = advance(pr, lane)
         return jax.lax.cond(lane.peak, lambda l: refine(pr, l), lambda l: l, lane)
 
     lane = jax.lax.while_loop(lambda l: ~l.done, body, lane)
-    metrics = lane_metrics(pr, lane, loop.V4_0)
+    metrics = lane_metrics(pr, lane)
     return metrics, (saved_records(pr, lane, keep) if keep else None)

@@ -104,8 +104,10 @@ def simulate(plant: PlantParams, model: PlantParams, gains: ARCGains | PIDGains,
         a run that uses it up stops with :attr:`Status.MAX_STEPS`.
       adjoint: how gradients pass through an adaptive solve: "reverse"
         (``jax.grad``, checkpointed; default) or "forward" (``jax.jvp``, ``jacfwd``).
-      stages: RK4's stage layout, "scan" (default; shortest compile) or
-        "unrolled" (faster per step, longer compile; :func:`~ehs_jax.rk4_step`).
+      stages: the Runge-Kutta stage layout, "scan" (default; shortest
+        compile) or "unrolled" (faster per step, longer compile): RK4's
+        (:func:`~ehs_jax.rk4_step`) and the fused adaptive engine's
+        (:class:`~ehs_jax.Adaptive`).
       check_dt: "rk4" with concrete inputs: refuse a dt for which RK4 is
         unstable on a stable linear mode of the closed loop at t = 0.
     The loop:

@@ -223,7 +223,7 @@ def run_cases(static: Static, init_trajectory: bool, inputs, traced_of):
         return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
 
     n = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    metrics, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
+    metrics, counts = run_queue(static, bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
     return metrics, None, counts[None]
 
 
@@ -361,9 +361,11 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None
       fields: which trajectory fields to keep (default all); e.g. ("e", "u").
       progress: show a progress bar over chunks.
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
-      stages: "rk4"'s stage layout, "scan", "unrolled" or "auto" (default):
-        unrolled from :data:`UNROLL_CASE_STEPS` case-steps on, where its
-        faster steps repay its longer compile (see :func:`~ehs_jax.simulate`).
+      stages: the Runge-Kutta stage layout, "scan", "unrolled" or "auto"
+        (default): for "rk4", unrolled from :data:`UNROLL_CASE_STEPS`
+        case-steps on, where its faster steps repay its longer compile; for
+        an adaptive solver, "auto" is "scan" (its unrolled step is a few per
+        cent faster and compiles ~4x longer; see :class:`~ehs_jax.Adaptive`).
       group: a :class:`~ehs_jax.Pilot` that orders the cases by difficulty
         and then chunks them in its smaller ``chunk_size`` (adaptive
         continuous-control runs of more cases than devices; one extra

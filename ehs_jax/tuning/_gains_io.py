@@ -40,5 +40,8 @@ def save_gains(path, gains) -> None:
 
 def load_gains(path):
     """:class:`ARCGains` / :class:`PIDGains` from :func:`save_gains`' file or a tune.json gains mapping."""
-    data = json.loads(Path(path).read_text())
-    return gains_from_dict(data["gains"] if "type" in data else data)
+    try:
+        data = json.loads(Path(path).read_text())
+        return gains_from_dict(data["gains"] if isinstance(data, dict) and "type" in data else data)
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError, KeyError) as err:
+        raise ValueError(f"{path}: not a gains file of ehs_jax.save_gains or a tune.json gains mapping ({err})") from err

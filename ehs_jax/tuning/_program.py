@@ -222,7 +222,7 @@ def loss_program(cases: Cases, controller="arc", mode: str = "reverse", *, gains
       mode: "primal" (the loss only), "forward" (one jvp per parameter),
         "reverse" (checkpointed reverse mode, memory bounded in the horizon)
         or a :class:`SmoothedGradient` (primal passes only).
-      stages: the RK4 stage layout, as in :func:`~ehs_jax.run_batch`.
+      stages: the Runge-Kutta stage layout, as in :func:`~ehs_jax.run_batch`.
       devices: the cases are split over these, one program each (default
         those of ``jax.devices()`` that divide the batch size, every process's
         across processes: :func:`~ehs_jax.devices_dividing`).

@@ -265,6 +265,12 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
         raise ValueError(f"max_saturation must be a fraction of the run in [0, 1], got {max_saturation!r}")
     if not isinstance(monotone, bool):
         raise ValueError(f"monotone must be True or False, got {monotone!r}")
+    for name, value in (("learning_rate", learning_rate), ("clip_norm", clip_norm)):
+        # a rate <= 0 would ascend the loss (or stand still) without a word
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    if isinstance(lr_decay, bool) or not isinstance(lr_decay, (int, float)) or not 0 < lr_decay <= 1:
+        raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
     setup = default_setup() if setup is None else setup
     u_limit = counted_current(u_limit, scenario=scenario, setup=setup)
     space = gain_space(controller) if space is None else space
@@ -288,8 +294,6 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
     if screen is not None:
         screened = prepare(screen.top_k, screen, screen.t_final, None)
         screen_parts = (screen, screened.metrics, screened)
-    if not 0 < lr_decay <= 1:
-        raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
     lr = learning_rate if lr_decay == 1 else optax.cosine_decay_schedule(learning_rate, n_steps, alpha=lr_decay)
     opt = optimizer or optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr))
 
