@@ -7,7 +7,7 @@ stay physical by construction:
 
 * chamber volumes V1 = V1_0 + A x_L and V2 = V2_0 - alpha A x_L (alpha =
   A2/A1: 1 for the paper's double rod, else a single-rod cylinder);
-* dP_i/dt = beta(P_i)/V_i (Q_i -+ A_i v -+ C_in (P1 - P2) - C_ext P_i);
+* dP_i/dt = beta(P_i)/V_i (Q_i -+ A_i v -+ C_in (P1 - P2) - C_ext (P_i - p_atm));
 * a critical-centre four-way valve: x_v > 0 opens supply -> 1 and 2 -> return,
   x_v < 0 supply -> 2 and 1 -> return; each port passes the turbulent orifice
   flow k x sgn(dP) sqrt(|dP|), made C-infinity near dP = 0 by Simscape's

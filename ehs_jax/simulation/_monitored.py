@@ -97,7 +97,9 @@ class Monitored(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
 
     def init(self, terms, t0, t1, y0, args):
         inner = self.solver.init(terms, t0, t1, y0, args)
-        f0 = self._vf_at(terms, t0, y0, args, inner)
+        # evaluated, not read from the state: an FSAL solver's initial state holds zeros in its f slot
+        # (diffrax fills it on the first step), which would leave |u(0)| and V4(0) out of the maxima
+        f0 = self.solver.func(terms, t0, y0, args)
         values, active = self.monitor(t0, y0, f0)
         best = jax.tree_util.tree_map(lambda v, a: jnp.where(a, v, jnp.zeros_like(v)), values, active)
         if self.refine is None:
