@@ -349,8 +349,10 @@ _RHS_RK4, _RHS_TSIT5 = 4, 6
 def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> dict:
     """The default engine (fused steps on refilled lanes) against solver="rk4", dt=2e-5, on the same cases.
 
-    Three batches of n_matched cases x t_final: the matched robustness batch at
-    the default gains, and the tuning batch at the campaign's tuned ARC gains;
+    Two batches of n_matched cases x t_final: the matched robustness batch at
+    the default gains, and the tuning batch at the campaign's tuned ARC gains,
+    each on RK4, the default engine (its stages unrolled at this size) and
+    the same with scanned stages;
     and one forward-mode tuning step (the loss and its gradient over n_tuning
     tuning cases, tuned gains).  Per batch: wall times, steps, lane
     efficiency, the cost per lane right-hand side, and the ceiling the step
@@ -365,7 +367,8 @@ def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> d
     out = {"t_final": t_final, "cases": n_matched, "lanes_per_device": lanes, "devices": N_DEVICES}
     for name, (cases, gains) in batches.items():
         row = {}
-        for engine_name, kw in (("rk4", fixed), ("default", dict(group=ej.Pilot(lanes=lanes)))):
+        for engine_name, kw in (("rk4", fixed), ("default", dict(group=ej.Pilot(lanes=lanes))),
+                                ("scan", dict(group=ej.Pilot(lanes=lanes), stages="scan"))):
             run = lambda kw=kw: ej.run_batch(cases, "arc", gains=gains, t_final=t_final, chunk_size=n_matched, **kw)  # noqa: E731
             t0 = time.perf_counter()
             run()
@@ -382,6 +385,9 @@ def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> d
             "rk4": 1e6 * rk4["wall_s"] * N_DEVICES / (rhs_rk4 * n_matched),
             "default": 1e6 * fused["wall_s"] * N_DEVICES / (_RHS_TSIT5 * lane_iterations)}
         out[name] = row
+        scan = row["scan"]
+        print(f"engine, {name}: scanned stages {scan['wall_s']:.1f} s (first call {scan['first_call_s']:.1f} s) "
+              f"against the default's {fused['wall_s']:.1f} s (first call {fused['first_call_s']:.1f} s)", flush=True)
         print(f"engine, {name} {n_matched} x {t_final:g} s: rk4 {rk4['wall_s']:.1f} s, default {fused['wall_s']:.1f} s "
               f"({fused['speedup_vs_rk4']:.2f}x; ceiling {row['ceiling_vs_rk4']:.1f}x), steps {fused['steps_mean']:.0f} "
               f"mean, lanes {fused['lane_efficiency']:.2f}, us per lane-RHS {row['us_per_lane_rhs']['default']:.2f} "

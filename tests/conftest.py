@@ -6,11 +6,17 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
+# equinox's runtime checks (diffrax's check of the save times) are host callbacks, and JAX never stores a
+# program that holds one in its cache, so every simulate() that saves points compiled anew on every run.
+# ehs_jax validates those inputs before tracing and reports failures as Status flags, so the tests turn
+# the checks into NaN: every program is cacheable.  Set before equinox is imported; children inherit it.
+os.environ.setdefault("EQX_ON_ERROR", "nan")
 
-import ehs_jax as ej
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import ehs_jax as ej  # noqa: E402
 
 ej.enable_x64()
 jax.config.update("jax_numpy_dtype_promotion", "strict")
@@ -102,3 +108,68 @@ def tuned_gains():
 def gain_set(request, gains, tuned_gains):
     """Each law test twice: the default gains (kI = 0) and the committed tuned gains (kI = 96)."""
     return gains if request.param == "default" else tuned_gains
+
+
+# The quick tier: `pytest -m quick`, what to run while developing (<= 5 min on 2 cores; CI and the README's
+# command run everything).  It touches every source module: each equation's independent check (the SymPy
+# law, the NumPy/SciPy loop on a few cases, closed forms), every Status flag on every engine, the fused
+# step against diffrax, the bad-input checks, and the cheap parts of the studies and tuning.  A file
+# maps to ALL of its tests or to the names (a parametrized test's "name[id]" picks one case) it
+# contributes; the slow rest (long runs, sharding, processes, notebooks, whole tuning runs) is left out.
+ALL = "all"
+QUICK = {
+    "test_cylinder.py": ALL, "test_params.py": ALL, "test_statistics.py": ALL, "test_io.py": ALL,
+    "test_docs.py": ALL, "test_references.py": ALL, "test_plant.py": ALL, "test_fastmath.py": ALL,
+    "test_trajectory.py": ALL, "test_projection.py": ALL, "test_symbolic_oracle.py": ALL, "test_status.py": ALL,
+    "test_claims.py": ALL,
+    "test_arc_law.py": ("test_autodiff_partials_match_finite_differences", "test_lemma3b_identity_for_adaptive_backstepping",
+                        "test_dense_and_sparse_partials_give_the_same_law", "test_arc_control_public_signature",
+                        "test_lemma3a_where_the_robust_term_is_critical"),
+    "test_fused.py": ("test_fused_step_is_diffrax_step", "test_tableau_of_other_solvers_is_none",
+                      "test_runaway_case_stops_flagged"),
+    "test_engine.py": ("test_bad_numerics_are_refused_before_anything_runs",
+                       "test_a_step_budget_is_its_own_status_and_divergence_another"),
+    "test_oracle_loop.py": ("test_simulate_matches_the_independent_oracle[pid]",
+                            "test_simulate_matches_the_independent_oracle[arc_on_ref]",
+                            "test_simulate_matches_the_independent_oracle[drc_on_ref]",
+                            "test_max_u_counts_the_current_at_t0[forward]"),
+    "test_tuning.py": ("test_auto_gradient_takes_reverse_mode_from_its_batch_size_on", "test_gains_json_roundtrip",
+                       "test_the_default_space_holds_exactly_the_gains_the_variant_reads",
+                       "test_a_monotone_step_must_not_raise_the_loss_on_its_own_batch",
+                       "test_heldout_summary_counts_diverged_cases",
+                       "test_steps_with_more_diverged_cases_or_railing_than_tolerated_are_rejected",
+                       "test_gain_space_roundtrip_freeze_and_projection", "test_peak_screen_term_and_options",
+                       "test_peak_screen_picks_the_worst_stable_peaks_and_tolerates_the_starts_divergence",
+                       "test_loss_reductions_and_terms",
+                       "test_the_saturation_term_leaves_out_failed_and_force_limited_cases_and_is_bounded_per_case",
+                       "test_a_diverged_case_counts_as_diverged_rms_without_gradient",
+                       "test_bad_tuning_configuration_is_refused", "test_resume_continues_an_interrupted_run_exactly",
+                       "test_the_smoothed_gradient_is_the_antithetic_mean_of_its_directions"),
+    "test_simulate_api.py": ("test_numerics_as_one_object_equal_the_keywords_and_refuse_both",
+                             "test_bad_configuration_raises", "test_a_fixed_step_object_runs_as_rk4_does",
+                             "test_compare_controllers_runs_the_given_gains_and_refuses_strangers"),
+    "test_controller.py": ("test_a_gains_pytree_of_another_law_is_refused", "test_the_named_controllers_resolve_to_two_laws",
+                           "test_the_laws_feedback_closes_the_loop",
+                           "test_the_gradient_through_the_law_matches_finite_differences",
+                           "test_the_loop_applies_the_law_on_the_raw_reference_and_reports_no_lyapunov_terms",
+                           "test_run_batch_runs_the_law_case_by_case"),
+    "test_batch.py": ("test_worst_case_ratio_to_a_diverged_random_sample_is_no_number", "test_drift_changes_the_true_plant",
+                      "test_sample_cases_options_and_determinism", "test_plots_draw_from_batch_results",
+                      "test_sample_cases_cover_the_uncertainty_set_and_keep_assumption_1",
+                      "test_bad_input_is_refused_clearly", "test_one_rule_says_which_current_a_study_counts"),
+    "test_two_chamber_loop.py": ("test_time_at_the_force_limit_is_the_trajectorys",
+                                 "test_bad_two_chamber_input_is_refused_clearly",
+                                 "test_sample_cases_draws_cylinders_within_their_spreads_on_their_own_stream",
+                                 "test_a_chamber_driven_empty_stops_the_run_with_its_own_flag[rk4]"),
+    "test_closed_loop.py": ("test_reduced_valve_coordinates_keep_x_v_past_the_pressure_limit",
+                            "test_pid_run_through_the_pressure_limit_matches_scipy_in_physical_coordinates"),
+    "test_notebooks.py": ("test_notebook_is_committed_executed_top_to_bottom",),
+    "test_distributed.py": ("test_bad_launch_arguments_are_refused_before_anything_starts",),
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        chosen = QUICK.get(item.path.name, ())
+        if chosen == ALL or getattr(item, "originalname", item.name) in chosen or item.name in chosen:
+            item.add_marker(pytest.mark.quick)

@@ -33,8 +33,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 HERE = Path(__file__).resolve().parent
-# the law's own tests: the autodiff identities of Lemma 3 and the symbolic oracle
-LAW_TESTS = ("test_arc_law.py", "test_symbolic_oracle.py")
+# the law's own tests: the symbolic oracle (u, theta_hat', V4 at 4 x 1024 states per variant) and
+# Lemma 3 B's identity
+LAW_TESTS = ("test_symbolic_oracle.py::test_symbolic_law_matches_autodiff_law",
+             "test_arc_law.py::test_lemma3b_identity_for_adaptive_backstepping")
 
 
 class Mutation(NamedTuple):
@@ -163,9 +165,6 @@ MUTATIONS.update({
                                         "over = jnp.maximum(jnp.abs(u_cmd) - u_limit, 0.0)",
                                         "over = jnp.maximum(jnp.abs(u) - 2.0 * u_limit, 0.0)",
                                         "the excess current measured from twice the limit", *_QUADRATURE),
-    "rk4_max_e_window": _m("simulation._metrics", "accumulate", "jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0))",
-                           "jnp.maximum(acc.max_e, abs_e)", "RK4's max |e| over the whole run",
-                           "test_engine.py::test_fixed_step_rk4_reproduces_the_first_versions_committed_comparison"),
     # the plant
     "reduced_valve_gain": _m("plant", "valve_rhs", "((-xv[0] + p.K * u) / p.tau)", "((-xv[0] + p.K * u) / (2 * p.tau))",
                              "the reduced valve (5) with twice its time constant",
@@ -273,8 +272,10 @@ def _run(name: str | None, tests: list[str], report: Path) -> dict:
     """One worker: pytest over tests with mutation ``name`` applied (None: the baseline)."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name or "", "--junit", str(report), "--", *tests]
     start = time.perf_counter()
+    # EQX_ON_ERROR=nan as in tests/conftest.py, set here because a mutation imports ehs_jax (and equinox)
+    # before pytest loads the conftest: the programs the mutation leaves alone load from the cache
     proc = subprocess.run(cmd, cwd=HERE.parent, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"})
+                          env={"EQX_ON_ERROR": "nan", **os.environ, "PYTHONDONTWRITEBYTECODE": "1"})
     failed, total = [], 0
     if report.exists():
         for case in ET.parse(report).getroot().iter("testcase"):

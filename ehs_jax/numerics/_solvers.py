@@ -84,9 +84,10 @@ class Adaptive:
     pcoeff, icoeff: the step-size controller's PI coefficients.
     adjoint: :data:`ADJOINTS`.
     stages: the fused engine's stage layout (:data:`STAGES`): "scan"
-      (default: the law appears once in the program, a ~4x shorter compile)
-      or "unrolled" (XLA fuses across the stages: a few per cent faster per
-      step).  ``diffeqsolve`` lays out its own.
+      (default: the law appears once in the program, about half the
+      compile) or "unrolled" (XLA fuses across the stages: ~1.6x faster per
+      step in a refilled batch).  ``run_batch(stages="auto")`` picks by the
+      batch's size; ``diffeqsolve`` lays out its own.
     """
 
     method: Any = DEFAULT_SOLVER

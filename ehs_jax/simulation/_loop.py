@@ -305,23 +305,12 @@ class Loop(NamedTuple):
 
 def make_loop(static: Static, traced: Traced) -> Loop:
     """The closed loop for one configuration."""
-    loop = rebuild_loop(static, (traced, jnp.eye(4, dtype=traced.x0.dtype), jnp.zeros((), traced.x0.dtype)))
+    ref = _tree.combine(traced.ref, static.ref)
+    dist = None if static.dist is None else _tree.combine(traced.dist, static.dist)
+    loop = Loop(static, traced, ref, dist, jnp.eye(4, dtype=traced.x0.dtype), jnp.zeros((), traced.x0.dtype))
     if static.law.filters_reference and loop.sampled:  # loop-invariant: computed once here, not per control update
         loop = loop._replace(transition=jax.scipy.linalg.expm(filter_matrix(traced.gains.filter_pole) * loop.control_dt))
     return loop
-
-
-def loop_arrays(loop: Loop) -> tuple:
-    """A bound loop's arrays, (traced, transition, V4_0): what a loop carries per lane (:func:`rebuild_loop`)."""
-    return loop.traced, loop.transition, loop.V4_0
-
-
-def rebuild_loop(static: Static, arrays: tuple) -> Loop:
-    """The :class:`Loop` of ``static`` and :func:`loop_arrays`' arrays (no computation: the callables are views)."""
-    traced, transition, V4_0 = arrays
-    ref = _tree.combine(traced.ref, static.ref)
-    dist = None if static.dist is None else _tree.combine(traced.dist, static.dist)
-    return Loop(static, traced, ref, dist, transition, V4_0)
 
 
 def physical_x0(x0: ArrayLike, static: Static, plant: PlantParams, cylinder: CylinderParams | None) -> Array:

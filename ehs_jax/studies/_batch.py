@@ -41,7 +41,7 @@ from ..controllers._laws import resolve_controller
 from ..simulation import CaseMetrics, Solution, Status
 from ..simulation._problem import prepare
 from ..simulation._simulate import run, solution
-from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, FixedStep, fixed_step_dt
+from ..numerics._solvers import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL, DEFAULT_SOLVER, Adaptive, FixedStep, fixed_step_dt
 
 __all__ = ["Scenario", "MATCHED", "REALISTIC", "BatchResult", "run_batch", "summarize", "UNROLL_CASE_STEPS",
            "counted_current", "prepare_batch"]
@@ -223,7 +223,7 @@ def run_cases(static: Static, init_trajectory: bool, inputs, traced_of):
         return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
 
     n = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    metrics, counts = run_queue(static, bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
+    metrics, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
     return metrics, None, counts[None]
 
 
@@ -293,7 +293,7 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | 
     if partials not in ("sparse", "dense"):
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
     numerics = static.solver
-    if isinstance(numerics, FixedStep) and not isinstance(solver, FixedStep):  # an object's stages are its own
+    if not isinstance(solver, (FixedStep, Adaptive)):  # an object's stages are its own
         numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * static.n_control * max(static.n_sub, 1)))
     if not isinstance(lanes, int) or lanes < 0:
         raise ValueError(f"lanes must be an int >= 0, got {lanes!r}")
@@ -361,11 +361,10 @@ def run_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | None
       fields: which trajectory fields to keep (default all); e.g. ("e", "u").
       progress: show a progress bar over chunks.
       init_trajectory, divergence_threshold: as in :func:`~ehs_jax.simulate`.
-      stages: the Runge-Kutta stage layout, "scan", "unrolled" or "auto"
-        (default): for "rk4", unrolled from :data:`UNROLL_CASE_STEPS`
-        case-steps on, where its faster steps repay its longer compile; for
-        an adaptive solver, "auto" is "scan" (its unrolled step is a few per
-        cent faster and compiles ~4x longer; see :class:`~ehs_jax.Adaptive`).
+      stages: the Runge-Kutta stage layout (RK4's, or the fused adaptive
+        engine's), "scan", "unrolled" or "auto" (default): unrolled from
+        :data:`UNROLL_CASE_STEPS` case-steps (cases x t_final / the setup's
+        dt) on, where its faster steps repay its longer compile.
       group: a :class:`~ehs_jax.Pilot` that orders the cases by difficulty
         and then chunks them in its smaller ``chunk_size`` (adaptive
         continuous-control runs of more cases than devices; one extra

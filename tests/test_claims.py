@@ -1,0 +1,39 @@
+"""Numbers the README and the results pages quote, read back from the committed JSON they come from.
+
+Each claim is the exact text a page prints, rebuilt from its JSON: a re-run
+that moves a number, or an edit of the page, makes the two disagree here.
+Catches a stale quotation (as the README's "0.0095x PID" was, where the
+campaign's JSON says 0.0055 [0.0042, 0.0069]).
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _json(path):
+    return json.loads((ROOT / path).read_text())
+
+
+def _paired(controller, fmt):
+    p = _json("results/campaign/campaign.json")["paired"]["matched"]["arc_vs_tuned"][controller]
+    return fmt.format(p["ratio"], *p["ratio_ci"])
+
+
+CLAIMS = {
+    "tuned ARC / DRC": ("README.md", lambda: _paired("drc", "{0:.2f}× DRC's [{1:.2f}, {2:.2f}]")),
+    "tuned ARC / AC": ("README.md", lambda: _paired("ac", "{0:.2f}× AC's [{1:.2f}, {2:.2f}]")),
+    "tuned ARC / PID": ("README.md", lambda: _paired("pid", "{0:.4f}× PID's [{1:.4f}, {2:.4f}]")),
+    "main job's wall time": ("docs/results/compare.md",
+                             lambda: f"({_json('results/compare/compare.json')['wall_s']:.1f} s for all five"),
+}
+
+
+@pytest.mark.parametrize("name", list(CLAIMS))
+def test_quoted_numbers_are_the_committed_jsons(name):
+    page, claim = CLAIMS[name]
+    text = " ".join((ROOT / page).read_text().split())  # a claim may wrap across lines
+    assert claim() in text, f"{page} should quote {claim()!r} ({name})"
