@@ -126,7 +126,7 @@ QUICK = {
                         "test_dense_and_sparse_partials_give_the_same_law", "test_arc_control_public_signature",
                         "test_lemma3a_where_the_robust_term_is_critical"),
     "test_fused.py": ("test_fused_step_is_diffrax_step", "test_tableau_of_other_solvers_is_none",
-                      "test_runaway_case_stops_flagged"),
+                      "test_runaway_case_stops_flagged", "test_auto_stages_unroll_a_batch_from_the_same_size_as_rk4"),
     "test_engine.py": ("test_bad_numerics_are_refused_before_anything_runs",
                        "test_a_step_budget_is_its_own_status_and_divergence_another"),
     "test_oracle_loop.py": ("test_simulate_matches_the_independent_oracle[pid]",

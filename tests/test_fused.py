@@ -187,3 +187,18 @@ def test_fused_run_budget_divergence_and_saved_points(setup):
     for k, scale in enumerate((1e-2, 1e-1, 1e6, 1e-5)):
         np.testing.assert_allclose(fused.x[:, k], ref.x[:, k], rtol=1e-5, atol=1e-6 * scale, err_msg=f"x[{k}]")
     np.testing.assert_allclose(fused.e, ref.e, rtol=0, atol=1e-8)
+
+
+def test_auto_stages_unroll_a_batch_from_the_same_size_as_rk4():
+    """run_batch's stages="auto": the fused engine's stages unrolled from UNROLL_CASE_STEPS case-steps (cases x
+    t_final / the setup's dt, RK4's count) on, scanned below; an Adaptive object keeps its own layout."""
+    dt = ej.default_setup().dt
+    big = int(round(ej.UNROLL_CASE_STEPS * dt / 2.0))  # cases of 2 s that reach the threshold
+    for n, want in ((big, "unrolled"), (big - 1, "scan")):
+        cases = ej.sample_cases(jax.random.key(0), n)
+        for solver in ("tsit5", "rk4"):
+            static = ej.prepare_batch(cases, "arc", t_final=2.0, solver=solver, stages="auto")[0]
+            assert static.solver.stages == want, (n, solver)
+    own = ej.prepare_batch(ej.sample_cases(jax.random.key(0), big), "arc", t_final=2.0, stages="auto",
+                           solver=ej.Adaptive(stages="scan"))[0]
+    assert own.solver.stages == "scan"

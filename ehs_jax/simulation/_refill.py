@@ -53,7 +53,7 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
 
     # A lane's problem is rebuilt from its case index at every step (a gather of the case's inputs,
     # fused into the step) rather than carried: a carried bound loop is ~100 leaves per lane through
-    # the while loop, and measured 25 % slower (docs/history.md).
+    # the while loop, and measured 43 % slower (docs/history.md).
     def problem_of(i, V4):
         loop, _ = bind_case(i)
         return _problem(loop._replace(V4_0=V4), num, tab)

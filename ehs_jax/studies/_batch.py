@@ -294,7 +294,9 @@ def prepare_batch(cases: Cases, controller="arc", *, gains=None, setup: Setup | 
         raise ValueError(f"partials must be 'sparse' or 'dense', got {partials!r}")
     numerics = static.solver
     if not isinstance(solver, (FixedStep, Adaptive)):  # an object's stages are its own
-        numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * static.n_control * max(static.n_sub, 1)))
+        # the batch's size in RK4 steps at the setup's dt (an adaptive run's own steps are not known yet)
+        steps = static.n_control * max(static.n_sub, 1) if isinstance(numerics, FixedStep) else int(round(t_final / setup.dt))
+        numerics = dataclasses.replace(numerics, stages=_pick_stages(stages, n * steps))
     if not isinstance(lanes, int) or lanes < 0:
         raise ValueError(f"lanes must be an int >= 0, got {lanes!r}")
     static = dataclasses.replace(static, keep=keep, checkpoint=checkpoint, partials=partials, solver=numerics,
