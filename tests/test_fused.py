@@ -12,7 +12,8 @@ from ehs_jax.numerics._erk import erk_step, pi_init, pi_update, tableau_of
 
 
 def _van_der_pol(t, y, mu=5.0):
-    return jnp.stack([y[1], mu * (1 - y[0] ** 2) * y[1] - y[0]])
+    # forced, so that a stage evaluated at the wrong time changes the steps
+    return jnp.stack([y[1], mu * (1 - y[0] ** 2) * y[1] - y[0] + jnp.sin(3.0 * t)])
 
 
 def _solve_fused(method, y0, t1, rtol, atol, dt0, stages="unrolled"):
@@ -45,9 +46,9 @@ def test_fused_step_is_diffrax_step(method, stages):
     """The same tableau, error norm and PI rule as diffeqsolve: the same accepted and rejected steps, the same end.
 
     Catches a wrong stage weight or node, a wrong error weight, a wrong error
-    order or PI exponent, a wrong factor clip after a rejection (each changes
-    the step sequence of this stiff-ish Van der Pol run), in either stage layout
-    (the scan's padded rows included).
+    order or PI exponent, a wrong factor clip after a rejection, a wrong node
+    (each changes the step sequence of this stiff-ish forced Van der Pol run),
+    in either stage layout (the scan's padded rows included).
     """
     y0 = jnp.asarray([2.0, 0.0])
     rtol = atol = 1e-7
