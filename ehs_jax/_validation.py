@@ -41,6 +41,12 @@ def positive(name: str, value: Any) -> None:
     check(name, value, lambda a: a > 0, "> 0")
 
 
+def positive_number(name: str, value: Any, why: str = "") -> None:
+    """Raise ``ValueError`` unless value is a finite Python number > 0 (not a bool): a static option."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+        raise ValueError(f"{name} must be a finite number > 0{why}, got {value!r}")
+
+
 def nonnegative(name: str, value: Any) -> None:
     check(name, value, lambda a: a >= 0, ">= 0")
 

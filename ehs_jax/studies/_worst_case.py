@@ -27,6 +27,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .._progress import progress_bar
+from .._validation import positive_number
 from ._batch import MATCHED, Scenario, run_case, prepare_batch
 from ._setup import Setup, default_setup
 from ._cases import Cases, broadcast_cylinder
@@ -259,8 +260,7 @@ def worst_case_search(key: ArrayLike, controller="arc", *, n_starts: int = 16, n
     for name, value in (("n_starts", n_starts), ("n_iters", n_iters)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive int, got {value!r}")
-    if isinstance(learning_rate, bool) or not isinstance(learning_rate, (int, float)) or not 0 < learning_rate < float("inf"):
-        raise ValueError(f"learning_rate must be a finite number > 0 (the search ascends), got {learning_rate!r}")
+    positive_number("learning_rate", learning_rate, " (the search ascends)")
     names, prepared, configs = _family(controller)
     n_c = len(names)
     setup = default_setup() if setup is None else setup

@@ -16,6 +16,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .._progress import progress_bar
+from .._validation import positive_number
 from ..studies._batch import Scenario, counted_current
 from ..studies._setup import Setup, default_setup
 from ..studies._cases import Cases
@@ -265,10 +266,9 @@ def tune(key: ArrayLike, controller="arc", *, gains=None, setup: Setup | None = 
         raise ValueError(f"max_saturation must be a fraction of the run in [0, 1], got {max_saturation!r}")
     if not isinstance(monotone, bool):
         raise ValueError(f"monotone must be True or False, got {monotone!r}")
-    for name, value in (("learning_rate", learning_rate), ("clip_norm", clip_norm)):
-        # a rate <= 0 would ascend the loss (or stand still) without a word
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
-            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    # a rate <= 0 would ascend the loss (or stand still) without a word
+    positive_number("learning_rate", learning_rate)
+    positive_number("clip_norm", clip_norm)
     if isinstance(lr_decay, bool) or not isinstance(lr_decay, (int, float)) or not 0 < lr_decay <= 1:
         raise ValueError(f"lr_decay must be in (0, 1], got {lr_decay!r}")
     setup = default_setup() if setup is None else setup
