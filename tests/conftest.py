@@ -76,6 +76,38 @@ if _PROFILE:
             f.write(json.dumps(row) + "\n")
 
 
+def _memory_maps() -> int:
+    try:
+        with open(f"/proc/{os.getpid()}/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:                      # not Linux
+        return 0
+
+
+def _max_map_count() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+# Each program XLA:CPU compiles keeps about six memory mappings for its code while it is alive, and JAX's
+# in-memory caches keep every program a process ever ran.  A test worker that runs many files (thousands
+# of programs, eager operations included) passes Linux's vm.max_map_count (65,530 by default) and the
+# next compilation segfaults inside LLVM: the crashed workers of two CI runs (docs/history.md).  So when
+# a file ends with the worker past half the limit (one file maps at most ~16,000), its programs are
+# dropped; a later file that needs one loads it from the persistent cache above.
+_MAPS_HIGH = _max_map_count() // 2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    yield
+    if _memory_maps() > _MAPS_HIGH:
+        jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def model():
     return ej.PlantParams()
