@@ -346,7 +346,7 @@ def _batch_row(res, rk4_wall: float | None = None) -> dict:
 _RHS_RK4, _RHS_TSIT5 = 4, 6
 
 
-def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> dict:
+def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128, partial=None) -> dict:
     """The default engine (fused steps on refilled lanes) against solver="rk4", dt=2e-5, on the same cases.
 
     Two batches of n_matched cases x t_final: the matched robustness batch at
@@ -358,7 +358,8 @@ def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> d
     efficiency, the cost per lane right-hand side, and the ceiling the step
     counts allow (RK4's right-hand sides over the engine's, at equal cost per
     right-hand side and perfect lanes).  Each timed call follows a call that
-    compiled it on the same shapes.
+    compiled it on the same shapes.  ``partial(out)``, if given, receives the
+    report so far after each batch (a long run that is stopped keeps its rows).
     """
     fixed = dict(solver="rk4", dt=2e-5, stages="unrolled")
     tuned = ej.load_gains(Path(__file__).resolve().parents[1] / "results" / "campaign" / "matched" / "arc_gains.json")
@@ -385,6 +386,8 @@ def engine(n_matched: int, n_tuning: int, t_final: float, lanes: int = 128) -> d
             "rk4": 1e6 * rk4["wall_s"] * N_DEVICES / (rhs_rk4 * n_matched),
             "default": 1e6 * fused["wall_s"] * N_DEVICES / (_RHS_TSIT5 * lane_iterations)}
         out[name] = row
+        if partial is not None:
+            partial(out)
         scan = row["scan"]
         print(f"engine, {name}: scanned stages {scan['wall_s']:.1f} s (first call {scan['first_call_s']:.1f} s) "
               f"against the default's {fused['wall_s']:.1f} s (first call {fused['first_call_s']:.1f} s)", flush=True)
@@ -450,8 +453,13 @@ def main() -> None:
         size["engine"] = (args.engine_cases,) + size["engine"][1:]
     if args.engine_only:
         report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                              "devices": N_DEVICES, "jax": jax.__version__}, "quick": args.quick,
-                  "engine": engine(*size["engine"])}
+                              "devices": N_DEVICES, "jax": jax.__version__}, "quick": args.quick}
+
+        def partial(rows):
+            write_json_atomic(args.out / "engine.json", all_finite({**report, "engine": rows, "complete": False}))
+
+        report["engine"] = engine(*size["engine"], partial=partial)
+        report["complete"] = True
         write_json_atomic(args.out / "engine.json", all_finite(report))
         print(f"wrote {args.out / 'engine.json'}")
         return

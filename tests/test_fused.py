@@ -61,6 +61,29 @@ def test_fused_step_is_diffrax_step(method, stages):
     np.testing.assert_allclose(y, sol.ys[-1], rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("stages", ["unrolled", "scan"])
+def test_stage_aux_is_each_stage_at_its_node_and_state(stages):
+    """With stage_aux, row i is the aux of stage i + 2, evaluated at t0 + c_i h on that stage's state.
+
+    The fused engine integrates its quadrature channels from these rows by the
+    solution weights, so a row out of order, at the wrong node, or a last row
+    that is not the step's end would change every RMS metric.  The state of
+    stage i + 2 is checked against the tableau written out independently.
+    """
+    tab = tableau_of(dfx.Tsit5)
+    f = lambda t, y: (_van_der_pol(t, y), (t, y))  # noqa: E731
+    t0, h, y0 = jnp.asarray(0.3), jnp.asarray(0.05), jnp.asarray([2.0, -1.0])
+    y1, _, _, (ts, ys) = erk_step(f, tab, t0, y0, _van_der_pol(t0, y0), h, stages=stages, stage_aux=True)
+    np.testing.assert_allclose(ts, 0.3 + 0.05 * np.asarray(tab.c), rtol=1e-15)
+    ks, expected = [np.asarray(_van_der_pol(t0, y0))], []
+    for ci, row in zip(tab.c, tab.a):
+        yi = np.asarray(y0) + 0.05 * sum(w * k for w, k in zip(row, ks))
+        expected.append(yi)
+        ks.append(np.asarray(_van_der_pol(0.3 + ci * 0.05, jnp.asarray(yi))))
+    np.testing.assert_allclose(ys, np.stack(expected), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(ys[-1], y1, rtol=1e-15)
+
+
 def test_tableau_of_other_solvers_is_none():
     """Implicit and non-Runge-Kutta solvers run under diffeqsolve."""
     assert tableau_of(dfx.Kvaerno5) is None and tableau_of(dfx.Euler()) is None

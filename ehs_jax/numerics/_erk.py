@@ -78,12 +78,15 @@ def _combine(weights, ks):
     return total
 
 
-def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Array, stages: str = "unrolled"):
+def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Array, stages: str = "unrolled",
+             stage_aux: bool = False):
     """One step of y' = f(t, y) from (t0, y0) with f0 = f(t0, y0) (FSAL).
 
     ``f(t, y) -> (dy, aux)``.  Returns (y1, y_error, f1, aux1) with f1, aux1
     at (t0 + h, y1), the last stage (the tableau is FSAL and SSAL, so y1 is
-    that stage's state and f1 is the next step's first stage).
+    that stage's state and f1 is the next step's first stage).  With
+    ``stage_aux`` aux1 is every evaluated stage's aux, stacked (leading axis
+    s - 1, stages 2..s; the last row is at (t0 + h, y1)).
 
     stages: "unrolled" writes the stages out (XLA fuses across them: the
     fastest step), "scan" evaluates them in a ``lax.scan`` over the tableau's
@@ -92,18 +95,21 @@ def erk_step(f: Callable, tab: Tableau, t0: Array, y0: Array, f0: Array, h: Arra
     stages in different orders, so they agree to round-off.
     """
     if stages == "scan":
-        return _erk_scan(f, tab, t0, y0, f0, h)
-    ks, yi, aux = [f0], y0, None
+        return _erk_scan(f, tab, t0, y0, f0, h, stage_aux)
+    ks, yi, auxes = [f0], y0, []
     for ci, row in zip(tab.c, tab.a):
         yi = y0 + h * _combine(row, ks)
         ki, aux = f(t0 + ci * h, yi)
         ks.append(ki)
+        auxes.append(aux)
     # SSAL: the last stage's state (its row of a is b) is the solution
     y_error = h * _combine(tab.b_error, ks)
-    return yi, y_error, ks[-1], aux
+    if stage_aux:
+        return yi, y_error, ks[-1], jax.tree_util.tree_map(lambda *a: jnp.stack(a), *auxes)
+    return yi, y_error, ks[-1], auxes[-1]
 
 
-def _erk_scan(f, tab: Tableau, t0, y0, f0, h):
+def _erk_scan(f, tab: Tableau, t0, y0, f0, h, stage_aux: bool):
     s, dtype = len(tab.b), y0.dtype
     rows = np.zeros((s - 1, s))
     for i, row in enumerate(tab.a):
@@ -120,7 +126,7 @@ def _erk_scan(f, tab: Tableau, t0, y0, f0, h):
     xs = (jnp.arange(s - 1), jnp.asarray(tab.c, dtype), jnp.asarray(rows, dtype))
     ks, (ys, auxes) = jax.lax.scan(stage, ks0, xs)
     y_error = h * jnp.tensordot(jnp.asarray(tab.b_error, dtype), ks, axes=1)
-    return ys[-1], y_error, ks[-1], jax.tree_util.tree_map(lambda a: a[-1], auxes)
+    return ys[-1], y_error, ks[-1], auxes if stage_aux else jax.tree_util.tree_map(lambda a: a[-1], auxes)
 
 
 class PIState(NamedTuple):

@@ -158,13 +158,24 @@ def _closed_loop(static, t, y, traced):
     peak refinement), and every trace then reuses one trace of the law.
     """
     loop = make_loop(static, traced)
-    nx = traced.x0.shape[0]
-    ds, rec = loop.rhs(t, unflatten_state(y, nx))
+    ds, rec = loop.rhs(t, unflatten_state(y, traced.x0.shape[0]))
     late = (t >= traced.t_settle).astype(y.dtype)
+    return jnp.concatenate([flatten_state(ds), integrands(loop, rec, late)]), rec
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _loop_rhs(static, t, y, traced):
+    """(d(loop state)/dt, record) at (t, y): :func:`_closed_loop` without its quadrature channels (y: (n,))."""
+    loop = make_loop(static, traced)
+    ds, rec = loop.rhs(t, unflatten_state(y, traced.x0.shape[0]))
+    return flatten_state(ds), rec
+
+
+def integrands(loop, rec, late) -> Array:
+    """(_NQ,) the quadrature channels' integrands from a record (late: 1.0 in the late window, else 0.0)."""
     V4 = loop.V4(rec.V4)
     u2, excess2, sat, abs_u = current_channels(rec.u, rec.u_cmd, loop.traced.u_limit)
-    q = jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, at_force_limit(loop, rec.x)])
-    return jnp.concatenate([flatten_state(ds), q]), rec
+    return jnp.stack([late * rec.e ** 2, u2, excess2, sat, abs_u, V4, at_force_limit(loop, rec.x)])
 
 
 def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):

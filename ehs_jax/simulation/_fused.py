@@ -40,7 +40,7 @@ from jax import Array
 
 from ..numerics._erk import PIState, Tableau, erk_step, pi_init, pi_update
 from ..plant import PRESSURE_LIMIT_FRACTION
-from ._adaptive import _ABS_U, _E2, _ESCAPE, _NQ, _V4, _Maxima, _closed_loop, _metrics, _scales
+from ._adaptive import _ABS_U, _E2, _ESCAPE, _NQ, _V4, _Maxima, _closed_loop, _loop_rhs, _metrics, _scales, integrands
 from ._loop import flatten_state
 from ._monitored import _hermite, _vertex_time
 from ._solution import CaseMetrics, Status
@@ -104,12 +104,41 @@ def _problem(loop, num, tab: Tableau, save_ts: tuple = ()) -> _Problem:
     return _Problem(loop, tab, num, atol, scales.shape[0], nx, scales, ts)
 
 
-def _field(pr: _Problem, late: Array):
-    """f(t, y) -> (dy, record) with the e^2 channel's indicator fixed to ``late`` (the step's)."""
+def _field(pr: _Problem):
+    """f(t, y) -> (dy, record) with the quadrature channels (y: (N,)), where one evaluation is all a step needs."""
     static, traced = pr.loop.static, pr.loop.traced
-    t_settle = jnp.where(late, -jnp.inf, jnp.inf).astype(traced.t_settle.dtype)
-    args = traced._replace(t_settle=t_settle)
-    return lambda t, y: _closed_loop(static, t, y, args)
+    return lambda t, y: _closed_loop(static, t, y, traced)
+
+
+# what the channels' integrands read of a stage's record (the rest is not carried out of the stages)
+_UNUSED = dict(e1=None, x_ref=None, theta_hat=None, z=None, u_a=None, u_s=None)
+
+
+def _state_field(pr: _Problem):
+    """f(t, y) -> (d(loop state)/dt, the record's fields the channels read), on the loop state alone."""
+    static, traced = pr.loop.static, pr.loop.traced
+
+    def f(t, y):
+        ds, rec = _loop_rhs(static, t, y, traced)
+        return ds, rec._replace(**_UNUSED)
+
+    return f
+
+
+def _stages(pr: _Problem, late: Array, t: Array, x: Array, dx: Array, h: Array):
+    """A step's stages on the loop state x (n,) from (t, x) with dx = d/dt there.
+
+    Returns (x1, its error estimate, dx at (t + h, x1), the channels'
+    integrands at stages 2..s (s - 1, _NQ), e and u at (t + h, x1)).  The
+    integrands are computed after the stages, from the stages' records:
+    computed inside each stage (as the ``diffeqsolve`` engine's vector field
+    does), XLA:CPU fuses the law into every channel's computation again, and
+    a lane-step costs 1.3x (unrolled) to 1.7x (scan) as much (docs/history.md).
+    """
+    loop, late = pr.loop, late.astype(x.dtype)
+    x1, x_err, dx1, recs = erk_step(_state_field(pr), pr.tab, t, x, dx, h, stages=pr.num.stages, stage_aux=True)
+    g = jax.vmap(lambda r: integrands(loop, r, late))(recs)
+    return x1, x_err, dx1, g, recs.e[-1], recs.u[-1]
 
 
 def _monitor(pr: _Problem, t, y, f) -> tuple[_Maxima, _Maxima]:
@@ -136,8 +165,7 @@ def lane_init(pr: _Problem, s0) -> Lane:
     dtype = pr.atol.dtype
     y0 = jnp.concatenate([flatten_state(s0), jnp.zeros(_NQ, dtype)])
     t0 = jnp.zeros((), dtype)
-    late = t0 >= loop.traced.t_settle
-    f0, rec0 = _field(pr, late)(t0, y0)
+    f0, rec0 = _field(pr)(t0, y0)
     values, active = _monitor(pr, t0, y0, f0)
     best = jax.tree_util.tree_map(lambda v, a: jnp.where(a, v, jnp.zeros_like(v)), values, active)
     pair = lambda a: jnp.stack([a, a])  # noqa: E731
@@ -185,11 +213,15 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     t1 = jnp.where(t1 > t_final - (1e-10 if t.dtype == jnp.float64 else 1e-6), t_final, t1)
     h = t1 - t
     # the first stage's e^2 channel belongs to this step's window (the FSAL value, to the last step's)
-    f0 = lane.f.at[n + _E2].set(jnp.where(late, lane.e ** 2, 0.0))
-    y1, y_err, f1, rec1 = erk_step(_field(pr, late), pr.tab, t, y, f0, h, stages=num.stages)
+    g0 = lane.f[n:].at[_E2].set(jnp.where(late, lane.e ** 2, 0.0))
+    x1, x_err, dx1, g, e1, u1 = _stages(pr, late, t, y[:n], lane.f[:n], h)
+    # the channels by the same weights as the loop state
+    q1 = y[n:] + h * jnp.tensordot(jnp.asarray(pr.tab.b, y.dtype), jnp.concatenate([g0[None], g]), axes=1)
+    y1, f1 = jnp.concatenate([x1, q1]), jnp.concatenate([dx1, g[-1]])
+    f0 = jnp.concatenate([lane.f[:n], g0])
     # diffrax's error scale (a NaN trial state falls back to y0) and the norm over the loop state
-    y1_scale = jnp.where(jnp.any(jnp.isnan(y1)), y, y1)
-    scaled = (y_err / (pr.atol + jnp.maximum(jnp.abs(y), jnp.abs(y1_scale)) * num.rtol))[:n]
+    y1_scale = jnp.where(jnp.any(jnp.isnan(x1)), y[:n], x1)
+    scaled = x_err / (pr.atol[:n] + jnp.maximum(jnp.abs(y[:n]), jnp.abs(y1_scale)) * num.rtol)
     finite = jnp.all(jnp.isfinite(scaled))
     error = jnp.where(finite, jnp.sqrt(jnp.mean(jnp.where(finite, scaled, 0.0) ** 2)), jnp.inf)
     accept, h_next, pi = pi_update(jax.lax.stop_gradient(error), h, lane.pi, pcoeff=num.pcoeff, icoeff=num.icoeff,
@@ -206,13 +238,13 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     save_i, ys = (lane.save_i, lane.ys) if pr.save_ts is None else _save(pr, lane, t, y, f0, t1, y1, f1)
     escaped = jnp.any(jnp.abs(y1[:nx]) > _ESCAPE * pr.scales[:nx])
     emptied = loop.chamber_empty(y1[:nx])
-    diverged = (jnp.abs(rec1.e) > traced.e_max) | escaped | emptied
-    runaway = ~diverged & (jnp.abs(rec1.u) > RUNAWAY_CURRENT)
+    diverged = (jnp.abs(e1) > traced.e_max) | escaped | emptied
+    runaway = ~diverged & (jnp.abs(u1) > RUNAWAY_CURRENT)
     status = (lane.status | jnp.where(diverged, int(Status.DIVERGED), 0) | jnp.where(emptied, int(Status.CHAMBER_EMPTY), 0)
               | jnp.where(runaway, int(Status.RUNAWAY), 0)).astype(jnp.int32)
     n_steps = lane.n_steps + 1
     ended = diverged | runaway | (t1 >= t_final)
-    stepped = Lane(t1, y1, f1, rec1.e, h_next, pi, best, shift(lane.tp, t1), shift(lane.yp, y1), shift(lane.fp, f1),
+    stepped = Lane(t1, y1, f1, e1, h_next, pi, best, shift(lane.tp, t1), shift(lane.yp, y1), shift(lane.fp, f1),
                    shift(lane.vp, values.max_u), n_steps, lane.n_rejected, status, ended, top, y_top, is_peak, save_i, ys)
     rejected = lane._replace(h=h_next, pi=pi, n_rejected=lane.n_rejected + 1, peak=jnp.zeros((), bool))
     new = _select(accept, stepped, rejected)
@@ -226,7 +258,7 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
 def refine(pr: _Problem, lane: Lane) -> Lane:
     """The maxima at the top of the peak :func:`advance` found (one right-hand side), where ``lane.peak``."""
     top, y_top = lane.top, lane.y_top
-    f_top, _ = _field(pr, top >= pr.loop.traced.t_settle)(top, y_top)
+    f_top, _ = _field(pr)(top, y_top)
     values, active = _monitor(pr, top, y_top, f_top)
     return lane._replace(best=_select(lane.peak, _count(lane.best, values, active), lane.best),
                          peak=jnp.zeros((), bool))
