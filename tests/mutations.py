@@ -159,7 +159,7 @@ MUTATIONS.update({
     "rk4_weights": _m("numerics._integrators", "rk4_step", "coeffs = (jnp.asarray(_C, dtype), jnp.asarray(_B, dtype))",
                       "coeffs = (jnp.asarray(_C, dtype), jnp.asarray((0.25, 0.25, 0.25, 0.25), dtype))",
                       "RK4 with equal stage weights (second order)",
-                      "test_plant.py::test_reduced_plant_matches_radau_and_rk4_is_fourth_order"),
+                      "test_plant.py::test_rk4_is_fourth_order_on_the_reduced_plant_against_radau"),
     # the metrics
     "rms_e_over_the_run": _m("simulation._metrics", "case_metrics", "rms_e=safe_sqrt(e2 / late)", "rms_e=safe_sqrt(e2 / span)",
                              "rms e averaged over the whole run, not the late window", *_QUADRATURE),

@@ -23,7 +23,24 @@ def _paired(controller, fmt):
     return fmt.format(p["ratio"], *p["ratio_ci"])
 
 
+def _engine_row(batch, label):
+    e = _json("results/benchmark/engine.json")["engine"][batch]
+    r, d, us = e["rk4"], e["default"], e["us_per_lane_rhs"]
+    return (f"| {label} | {r['wall_s']:.1f} | {d['wall_s']:.1f} | {d['speedup_vs_rk4']:.2f}× | "
+            f"{e['ceiling_vs_rk4']:.1f}× | {d['lane_efficiency']:.2f} | {us['default']:.2f} ({us['rk4']:.2f}) |")
+
+
+def _tuning_step():
+    e = _json("results/benchmark/engine.json")["engine"]["tuning_step"]
+    f = e["forward"]
+    return (f"| one forward-mode tuning step, {e['cases']} cases × {e['t_final']:g} s | {f['rk4']['median_s']:.1f} | "
+            f"{f['default']['median_s']:.1f} | {f['speedup_default_vs_rk4']:.2f}× |")
+
+
 CLAIMS = {
+    "engine, matched batch": ("docs/engine.md", lambda: _engine_row("matched", "matched, default gains")),
+    "engine, tuning batch": ("docs/engine.md", lambda: _engine_row("tuning", "tuning, campaign's tuned ARC gains")),
+    "engine, tuning step": ("docs/engine.md", _tuning_step),
     "tuned ARC / DRC": ("README.md", lambda: _paired("drc", "{0:.2f}× DRC's [{1:.2f}, {2:.2f}]")),
     "tuned ARC / AC": ("README.md", lambda: _paired("ac", "{0:.2f}× AC's [{1:.2f}, {2:.2f}]")),
     "tuned ARC / PID": ("README.md", lambda: _paired("pid", "{0:.4f}× PID's [{1:.4f}, {2:.4f}]")),

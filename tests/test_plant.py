@@ -33,7 +33,13 @@ def open_loop():
     return p, jax.jit(f), jax.jit(rk4, static_argnums=(1, 2))
 
 
-def test_reduced_plant_matches_radau_and_rk4_is_fourth_order(open_loop):
+def test_rk4_is_fourth_order_on_the_reduced_plant_against_radau(open_loop):
+    """An integrator test, not an equation test: RK4 and SciPy's Radau integrate the same ``ej.plant_rhs``.
+
+    Catches a wrong RK4 stage or weight (the order drops from 4); a wrong plant
+    equation moves both alike, which the closed-form test below and the
+    independent loop (tests/oracle_loop.py) catch instead.
+    """
     p, f, rk4 = open_loop
     x0 = jnp.array([0.0, 0.0, 0.0, 1e-4])
     T = 0.2

@@ -27,6 +27,8 @@ def test_solution_shapes_and_fields(model, gains, bounds):
         assert getattr(sol, name).shape == (n,)
     assert sol.status.shape == () and bool(sol.ok)
     np.testing.assert_allclose(sol.t[-1], 0.02)
+    # the saved fields sit in their own slots (the law returns u = u_a + u_s, so a swapped or shifted
+    # field breaks the sum); the law itself is the symbolic oracle's to check
     np.testing.assert_allclose(sol.u, sol.u_a + sol.u_s, rtol=1e-12, atol=1e-15)
 
 
@@ -59,7 +61,14 @@ def test_jit_vmap_grad_and_no_recompilation(model, gains, bounds):
     np.testing.assert_allclose(dk2, fd_k, rtol=1e-5)
 
 
-def test_closed_loop_matches_scipy_dop853(model, gains, bounds):
+def test_both_engines_integrate_closed_loop_ode_as_dop853_does(model, gains, bounds):
+    """An integrator test, not an equation test: SciPy's DOP853 integrates ``ej.closed_loop_ode``'s own rhs.
+
+    Catches an engine that integrates the loop it assembles wrongly (a stage,
+    the mapping between the integrated and physical states, the engines'
+    accuracy at dt = 1e-5 and rtol = 1e-10); the law and plant are checked
+    against code that shares nothing with ehs_jax in tests/test_oracle_loop.py.
+    """
     plant = ej.replace(model, m=55.0, beta_e=2.5e8)
     kw = dict(theta_hat0=ej.theta_from_plant(model), plant_friction="tanh",
               disturbance=ej.SinusoidalDisturbance(2.0, 1.0, 9.0, 0.3))
