@@ -455,12 +455,10 @@ def main() -> None:
         report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                               "devices": N_DEVICES, "jax": jax.__version__}, "quick": args.quick}
 
-        def partial(rows):
-            write_json_atomic(args.out / "engine.json", all_finite({**report, "engine": rows, "complete": False}))
+        def write(rows, complete=False):
+            write_json_atomic(args.out / "engine.json", all_finite({**report, "engine": rows, "complete": complete}))
 
-        report["engine"] = engine(*size["engine"], partial=partial)
-        report["complete"] = True
-        write_json_atomic(args.out / "engine.json", all_finite(report))
+        write(engine(*size["engine"], partial=write), complete=True)
         print(f"wrote {args.out / 'engine.json'}")
         return
     report = {"machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),

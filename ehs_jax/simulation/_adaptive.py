@@ -157,15 +157,17 @@ def _closed_loop(static, t, y, traced):
     traces a solver step several times (shape inference, the stage loop, the
     peak refinement), and every trace then reuses one trace of the law.
     """
-    loop = make_loop(static, traced)
-    ds, rec = loop.rhs(t, unflatten_state(y, traced.x0.shape[0]))
+    ds, rec = _loop_rhs(static, t, y, traced)
     late = (t >= traced.t_settle).astype(y.dtype)
-    return jnp.concatenate([flatten_state(ds), integrands(loop, rec, late)]), rec
+    return jnp.concatenate([ds, integrands(make_loop(static, traced), rec, late)]), rec
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _loop_rhs(static, t, y, traced):
-    """(d(loop state)/dt, record) at (t, y): :func:`_closed_loop` without its quadrature channels (y: (n,))."""
+    """(d(loop state)/dt, record) at (t, y): :func:`_closed_loop` without its quadrature channels.
+
+    y: the loop state (n,), or longer (the entries past it are not read).
+    """
     loop = make_loop(static, traced)
     ds, rec = loop.rhs(t, unflatten_state(y, traced.x0.shape[0]))
     return flatten_state(ds), rec
