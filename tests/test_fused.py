@@ -140,16 +140,46 @@ def test_refilled_lanes_give_each_case_its_own_metrics(mixed_cases):
     """Two lanes work through a queue of ten cases (hardest first) whose costs differ by >100x; each case's
     metrics are those it has when run alone (to the solver's tolerance).
 
-    Catches a refill that scatters a lane's metrics to the wrong case, gathers the wrong case's inputs, keeps
-    a finished lane's state (or step size, or controller state, or maxima) in its next case, or drops a case.
+    Catches a refill that scatters a lane's metrics or saved points to the wrong case, gathers the wrong case's
+    inputs, keeps a finished lane's state (or step size, or controller state, or maxima, or saved points) in
+    its next case, or drops a case.
     """
     one_device = jax.devices()[:1]
-    batch = ej.run_batch(mixed_cases, "arc", t_final=0.05, devices=one_device, group=ej.Pilot(lanes=2))
+    saving = dict(save_dt=0.005, fields=("e", "u", "x"))
+    batch = ej.run_batch(mixed_cases, "arc", t_final=0.05, devices=one_device, group=ej.Pilot(lanes=2), **saving)
     steps = batch.metrics.n_steps + batch.metrics.n_rejected
     assert steps.max() > 100 * steps.min()  # the premise: the lanes' cases end far apart
     assert batch.order is not None and batch.lane_efficiency > 0.5
-    alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device)
+    alone = [ej.run_batch(mixed_cases.take(np.array([i])), "arc", t_final=0.05, devices=one_device, **saving)
              for i in range(mixed_cases.n)]
+    # each case's saved points are its own: those it saves alone and, for one case, those of a single run's
+    # own saving (simulate: the lane's interpolation, not the batch's scatter of rows); rows after a failed
+    # run's end hold its last state.  Where a case takes the same steps in both programs its rows agree to
+    # round-off (measured <= 2e-8 of each component's scale); where the steps part (cases 2, 3, 5, 6, 9 on
+    # one run: 196 against 203 steps, ...) they agree to the solver's global error (measured <= 2.3e-4 of
+    # the scale, Q_L's); a row of the wrong case or interpolated on the wrong step is off by O(1e-2) or more
+    traj, t_end = batch.trajectories, batch.metrics.t_end
+    scales = np.array([1e-2, 1e-1, 1e6, 2e-5])  # x_L, v, P_L, Q_L (ej.STATE_SCALES)
+
+    def agree(i, x, u, metrics, k=0):
+        """Case i's rows against (x, u) of a run whose step counts are metrics[k]'s."""
+        same = (int(batch.metrics.n_steps[i]), int(batch.metrics.n_rejected[i])) == (
+            int(np.ravel(metrics.n_steps)[k]), int(np.ravel(metrics.n_rejected)[k]))
+        off_x = np.max(np.abs(traj.x[i] - x) / scales)
+        off_u = np.max(np.abs(traj.u[i] - u)) / np.max(np.abs(u))  # measured <= 6e-7 with equal steps
+        assert off_x <= (1e-7 if same else 1e-3) and off_u <= (1e-5 if same else 1e-3), \
+            f"case {i}: x {off_x:.2e} of the scale, u {off_u:.2e}, same steps: {same}"
+
+    for i, single in enumerate(alone):
+        if not bool(batch.metrics.failed[i]):
+            agree(i, single.trajectories.x[0], single.trajectories.u[0], single.metrics)
+    s, c = ej.default_setup(), mixed_cases.case(8)
+    run = ej.simulate(c.plant, s.model, ej.ARCGains(), s.bounds, s.ref, t_final=0.05, theta_hat0=c.theta_hat0,
+                      disturbance=c.disturbance, x0=c.x0, beta_drift=c.beta_drift, ts=traj.t, adjoint="forward")
+    agree(8, run.x, run.u, run.metrics)
+    for i in np.flatnonzero(np.asarray(batch.metrics.failed)):
+        after = np.asarray(traj.t) > t_end[i]
+        assert after.any() and (traj.x[i, after] == traj.x[i, after][:1]).all(), f"case {i}"
     # the same outcome, and metrics equal to the solver's tolerance: the batch and the single run are two
     # compiled programs, whose last-bit differences can flip a step's acceptance (measured: one run gave
     # every case its steps exactly, another gave case 2 196 accepted steps against 203); the runaway case's

@@ -40,7 +40,8 @@ from jax import Array
 
 from ..numerics._erk import PIState, Tableau, erk_step, pi_init, pi_update
 from ..plant import PRESSURE_LIMIT_FRACTION
-from ._adaptive import _ABS_U, _E2, _ESCAPE, _NQ, _V4, _Maxima, _closed_loop, _loop_rhs, _metrics, _scales, integrands
+from ._adaptive import (_ABS_U, _E2, _ESCAPE, _NQ, _V4, _closed_loop, _hold_after_end, _loop_rhs, _Maxima, _metrics,
+                        _scales, integrands)
 from ._loop import flatten_state
 from ._monitored import _hermite, _vertex_time
 from ._solution import CaseMetrics, Status
@@ -275,12 +276,10 @@ def lane_metrics(pr: _Problem, lane: Lane) -> CaseMetrics:
                     lane.n_rejected)
 
 
-def saved_records(pr: _Problem, lane: Lane, keep: tuple) -> dict:
-    """The kept record fields at the saved times (rows past a failed run's end hold its last state)."""
-    static, traced = pr.loop.static, pr.loop.traced
-    after = (pr.save_ts > lane.t)[:, None]
-    ys = jnp.where(after, lane.y[None], lane.ys)
-    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(pr.save_ts, ys)
+def saved_records(loop, ts: Array, ys: Array, keep: tuple) -> dict:
+    """The kept record fields {field: (n_save, ...)} of a run's saved points ys (n_save, N) at the times ts."""
+    static, traced = loop.static, loop.traced
+    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(ts, ys)
     return {f: getattr(rec, f) for f in keep}
 
 
@@ -295,4 +294,6 @@ def run_fused(loop, s0, num, tab: Tableau, *, save_ts: tuple, keep: tuple):
 
     lane = jax.lax.while_loop(lambda l: ~l.done, body, lane)
     metrics = lane_metrics(pr, lane)
-    return metrics, (saved_records(pr, lane, keep) if keep else None)
+    if not keep:
+        return metrics, None
+    return metrics, saved_records(loop, pr.save_ts, _hold_after_end(pr.save_ts, lane.ys, lane.t, lane.y), keep)

@@ -17,20 +17,66 @@ flip a step acceptance; the metrics then agree to the solver's tolerance).
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import Array
 
 from ..numerics._erk import Tableau
-from ._fused import _problem, advance, lane_init, lane_metrics, refine
+from ._adaptive import _hold_after_end
+from ._fused import _problem, advance, lane_init, lane_metrics, refine, saved_records
+from ._monitored import _hermite
 from ._solution import CaseMetrics
 
 __all__ = ["run_queue"]
 
 
-def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) -> tuple[CaseMetrics, jax.Array]:
-    """(CaseMetrics with leading axis n_cases, loop counts) of the cases 0, 1, ..., n_cases - 1, queued in that order.
+class _Saves(NamedTuple):
+    """The saved points of the lanes' runs (outside the lanes: a lane's step never copies them)."""
+
+    i: Array   # (L,) int32 each lane's next saved point
+    ys: Array  # (L, n_save, N) its run's points so far
+
+
+def _saves_start(ts: Array, saves: _Saves, takes: Array, y0: Array) -> _Saves:
+    """Where takes (L,), the lane's saves restart with its new run's initial point y0 (L, N)."""
+    first = ts[0] <= 0.0
+    ys = saves.ys.at[:, 0].set(jnp.where((takes & first)[:, None], y0, saves.ys[:, 0]))
+    return _Saves(jnp.where(takes, first.astype(jnp.int32), saves.i), ys)
+
+
+def _save_points(ts: Array, lanes, saves: _Saves) -> _Saves:
+    """The saved points that fall in each lane's last accepted step (t_a, t_b], interpolated on it.
+
+    Cubic Hermite on the step's ends (the lanes' last two accepted points), as
+    a single run saves.  Written batch-wide: a loop over the points due
+    (usually none or one per step), each a row scatter, where a ``vmap`` of
+    a per-lane loop would select the whole (L, n_save, N) buffer per pass.
+    """
+    n_save, L = ts.shape[0], saves.i.shape[0]
+    rows_of = jnp.arange(L)
+
+    def due(i):
+        return (i < n_save) & (ts[jnp.minimum(i, n_save - 1)] <= lanes.t)
+
+    def put(c):
+        i, ys = c
+        d = due(i)
+        tk = ts[jnp.minimum(i, n_save - 1)]
+        (ta, tb), (ya, yb), (fa, fb) = (lanes.tp[:, 0], lanes.tp[:, 1]), (lanes.yp[:, 0], lanes.yp[:, 1]), \
+            (lanes.fp[:, 0], lanes.fp[:, 1])
+        points = jax.vmap(_hermite)(tk, ta, tb, ya, yb, fa, fb)
+        ys = ys.at[rows_of, jnp.where(d, i, n_save)].set(points, mode="drop")
+        return i + d.astype(jnp.int32), ys
+
+    return _Saves(*jax.lax.while_loop(lambda c: jnp.any(due(c[0])), put, (saves.i, saves.ys)))
+
+
+def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau, *, save_ts: tuple = (),
+              keep: tuple = ()) -> tuple[CaseMetrics, dict | None, Array]:
+    """(CaseMetrics with leading axis n_cases, kept trajectories or None, loop counts) of the cases 0, 1, ...,
+    n_cases - 1, queued in that order.
 
     The loop counts, int32 (3,), are the iterations of the loop, those that
     refined a peak and those that refilled a lane: the lanes' efficiency is
@@ -39,9 +85,12 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
     bind_case(i) -> (loop, s0): the closed loop bound to case i
     (a traced int32; gathered inside the loop) and its initial state.  lanes:
     how many runs advance at once (at most n_cases; with one lane per case
-    nothing is refilled).
+    nothing is refilled).  save_ts, keep: the saved times [s] and the record
+    fields kept there ({field: (n_cases, n_save, ...)}; none when keep is
+    empty); a lane's steps do not depend on them.
     """
     L = min(int(lanes), int(n_cases))
+    saving = bool(keep)
 
     def start(i):
         loop, s0 = bind_case(i)
@@ -50,6 +99,12 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
     idx = jnp.arange(L, dtype=jnp.int32)
     lanes0, V4_0 = jax.vmap(start)(idx)
     counts0 = jnp.zeros(3, jnp.int32)
+    dtype = lanes0.y.dtype
+    ts = jnp.asarray(save_ts, dtype) if saving else None
+    saves0 = None
+    if saving:
+        empty = _Saves(jnp.zeros(L, jnp.int32), jnp.zeros((L, ts.shape[0], lanes0.y.shape[1]), dtype))
+        saves0 = _saves_start(ts, empty, jnp.ones(L, bool), lanes0.y)
 
     # A lane's problem is rebuilt from its case index at every step (a gather of the case's inputs,
     # fused into the step) rather than carried: a carried bound loop is ~100 leaves per lane through
@@ -58,50 +113,67 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau) 
         loop, _ = bind_case(i)
         return _problem(loop._replace(V4_0=V4), num, tab)
 
-    def step(idx_, V4_, lanes_, counts):
+    def step(idx_, V4_, lanes_, saves, counts):
         lanes_ = jax.vmap(lambda i, v, lane: advance(problem_of(i, v), lane))(idx_, V4_, lanes_)
         # the peak refinement's right-hand side, only where a lane found a peak
         any_peak = jnp.any(lanes_.peak)
         lanes_ = jax.lax.cond(any_peak, lambda l: jax.vmap(lambda i, v, lane: refine(problem_of(i, v), lane))(idx_, V4_, l),
                               lambda l: l, lanes_)
-        return lanes_, counts + jnp.stack([jnp.ones((), jnp.int32), any_peak.astype(jnp.int32), jnp.zeros((), jnp.int32)])
+        if saving:
+            saves = _save_points(ts, lanes_, saves)
+        return lanes_, saves, counts + jnp.stack([jnp.ones((), jnp.int32), any_peak.astype(jnp.int32),
+                                                  jnp.zeros((), jnp.int32)])
 
     def metrics(idx_, V4_, lanes_):
         return jax.vmap(lambda i, v, lane: lane_metrics(problem_of(i, v), lane))(idx_, V4_, lanes_)
 
+    def held(lanes_, saves):
+        """(L, n_save, N) each lane's saved points, the rows past its run's end holding its last state."""
+        return jax.vmap(lambda ys, t, y: _hold_after_end(ts, ys, t, y))(saves.ys, lanes_.t, lanes_.y)
+
+    def records(ys):
+        """The kept record fields of every case from its saved points ys (n_cases, n_save, N)."""
+        return jax.vmap(lambda i, y: saved_records(bind_case(i)[0], ts, y, keep))(
+            jnp.arange(n_cases, dtype=jnp.int32), ys)
+
     if L == n_cases:
         # every case has its lane: a lockstep loop, the metrics once at its end
-        lanes_, counts = jax.lax.while_loop(lambda c: ~jnp.all(c[0].done), lambda c: step(idx, V4_0, *c),
-                                           (lanes0, counts0))
-        return metrics(idx, V4_0, lanes_), counts
+        lanes_, saves, counts = jax.lax.while_loop(lambda c: ~jnp.all(c[0].done), lambda c: step(idx, V4_0, *c),
+                                                   (lanes0, saves0, counts0))
+        return metrics(idx, V4_0, lanes_), (records(held(lanes_, saves)) if saving else None), counts
 
     out0 = jax.eval_shape(lambda: metrics(idx, V4_0, lanes0))
     out0 = jax.tree_util.tree_map(lambda s: jnp.zeros((n_cases,) + s.shape[1:], s.dtype), out0)
-    carry0 = (lanes0, idx, V4_0, jnp.ones(L, bool), jnp.asarray(L, jnp.int32), out0, counts0)
+    ys_out0 = jnp.zeros((n_cases,) + saves0.ys.shape[1:], dtype) if saving else None
+    carry0 = (lanes0, saves0, idx, V4_0, jnp.ones(L, bool), jnp.asarray(L, jnp.int32), out0, ys_out0, counts0)
 
     def refill(carry):
-        lanes_, idx_, V4_, active, next_i, out, counts = carry
+        lanes_, saves, idx_, V4_, active, next_i, out, ys_out, counts = carry
         ended = lanes_.done & active
         m = metrics(idx_, V4_, lanes_)
         where = jnp.where(ended, idx_, n_cases)  # out of range: dropped
         out = jax.tree_util.tree_map(lambda o, v: o.at[where].set(v, mode="drop"), out, m)
+        if saving:
+            ys_out = ys_out.at[where].set(held(lanes_, saves), mode="drop")
         pos = next_i + jnp.cumsum(ended.astype(jnp.int32)) - 1
         takes = ended & (pos < n_cases)
         new_idx = jnp.where(takes, pos, idx_).astype(jnp.int32)
         fresh, fresh_V4 = jax.vmap(start)(new_idx)
         lanes_, V4_ = _where(takes, (fresh, fresh_V4), (lanes_, V4_))
+        if saving:
+            saves = _saves_start(ts, saves, takes, lanes_.y)
         active = jnp.where(ended, takes, active)
         counts = counts + jnp.asarray([0, 0, 1], jnp.int32)
-        return lanes_, new_idx, V4_, active, next_i + jnp.sum(ended).astype(jnp.int32), out, counts
+        return lanes_, saves, new_idx, V4_, active, next_i + jnp.sum(ended).astype(jnp.int32), out, ys_out, counts
 
     def body(carry):
-        lanes_, idx_, V4_, active, next_i, out, counts = carry
-        lanes_, counts = step(idx_, V4_, lanes_, counts)
-        carry = (lanes_, idx_, V4_, active, next_i, out, counts)
+        lanes_, saves, idx_, V4_, active, next_i, out, ys_out, counts = carry
+        lanes_, saves, counts = step(idx_, V4_, lanes_, saves, counts)
+        carry = (lanes_, saves, idx_, V4_, active, next_i, out, ys_out, counts)
         return jax.lax.cond(jnp.any(lanes_.done & active), refill, lambda c: c, carry)
 
-    carry = jax.lax.while_loop(lambda c: jnp.any(c[3]), body, carry0)
-    return carry[5], carry[6]
+    carry = jax.lax.while_loop(lambda c: jnp.any(c[4]), body, carry0)
+    return carry[6], (records(carry[7]) if saving else None), carry[8]
 
 
 def _where(mask, a, b):

@@ -198,7 +198,7 @@ def run_case(static: Static, init_trajectory: bool, traced: Traced, case: Cases)
 
 def refills(static: Static) -> bool:
     """Whether a batch of this configuration runs on refilled lanes (:mod:`ehs_jax.simulation._refill`)."""
-    return (static.lanes > 0 and static.solver.adaptive and static.n_sub == 0 and not static.keep
+    return (static.lanes > 0 and static.solver.adaptive and static.n_sub == 0
             and static.solver.fused_tableau() is not None)
 
 
@@ -223,8 +223,9 @@ def run_cases(static: Static, init_trajectory: bool, inputs, traced_of):
         return loop, jax.tree_util.tree_map(jnp.add, s0, _tree.anchored_zeros(s0, traced))
 
     n = jax.tree_util.tree_leaves(inputs)[0].shape[0]
-    metrics, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau())
-    return metrics, None, counts[None]
+    metrics, kept, counts = run_queue(bind_case, n, static.lanes, static.solver, static.solver.fused_tableau(),
+                                      save_ts=static.save_ts, keep=static.keep)
+    return metrics, kept, counts[None]
 
 
 def batch_impl(static: Static, init_trajectory: bool, traced: Traced, cases: Cases):

@@ -34,7 +34,7 @@ class Pilot(NamedTuple):
       in lockstep (``run_batch``'s ``chunk_size`` still bounds it, and it is
       rounded up to a multiple of the device count).
     lanes: runs advanced at once per device where the batch runs on the
-      fused engine (adaptive continuous control, metrics only): each lane
+      fused engine (adaptive continuous control): each lane
       takes the next case of the hardest-first queue when its run ends.
     """
 
