@@ -17,9 +17,10 @@ tableau (diffrax's), error norm and PI rule (:mod:`ehs_jax.numerics._erk`):
   its start, so the e^2 quadrature channel's indicator is constant on every
   step;
 * the maxima are taken at the accepted steps' ends, max |u| also at the top
-  of each local peak (the vertex of the parabola through the last three
-  ends, on the cubic Hermite interpolant: one more right-hand side where a
-  peak is found);
+  of each local peak that could raise it (the vertex of the parabola
+  through the last three ends, on the cubic Hermite interpolant: one more
+  right-hand side where such a peak is found; see
+  :data:`~ehs_jax.simulation._monitored.REFINE_ABOVE`);
 * an accepted step ends the run when the loop diverged (|e| beyond the
   threshold, a plant state beyond any physical range, an emptied chamber),
   when it ran away (:attr:`Status.RUNAWAY`: a current beyond
@@ -43,7 +44,7 @@ from ..plant import PRESSURE_LIMIT_FRACTION
 from ._adaptive import (_ABS_U, _E2, _ESCAPE, _NQ, _V4, _closed_loop, _hold_after_end, _loop_rhs, _Maxima, _metrics,
                         _scales, integrands)
 from ._loop import flatten_state
-from ._monitored import _hermite, _vertex_time
+from ._monitored import _hermite, _vertex, _worth_refining
 from ._solution import CaseMetrics, Status
 
 __all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics", "run_fused", "saved_records"]
@@ -232,7 +233,8 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     values, active = _monitor(pr, t1, y1, f1)
     best = _count(lane.best, values, active)
     (ta, tb), (ya, yb), (fa, fb) = lane.tp, lane.yp, lane.fp
-    is_peak, top = _vertex_time(ta, tb, t1, lane.vp[0], lane.vp[1], values.max_u)
+    is_peak, top, v_top = _vertex(ta, tb, t1, lane.vp[0], lane.vp[1], values.max_u)
+    is_peak = _worth_refining(is_peak, v_top, best.max_u)
     top = jnp.where(is_peak, top, t1)
     y_top = jnp.where(top < tb, _hermite(top, ta, tb, ya, yb, fa, fb), _hermite(top, tb, t1, yb, y1, fb, f1))
     shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
@@ -257,12 +259,15 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
 
 
 def refine(pr: _Problem, lane: Lane) -> Lane:
-    """The maxima at the top of the peak :func:`advance` found (one right-hand side), where ``lane.peak``."""
-    top, y_top = lane.top, lane.y_top
-    f_top, _ = _field(pr)(top, y_top)
-    values, active = _monitor(pr, top, y_top, f_top)
-    return lane._replace(best=_select(lane.peak, _count(lane.best, values, active), lane.best),
-                         peak=jnp.zeros((), bool))
+    """max |u| at the top of the peak :func:`advance` found (the law's current there), where ``lane.peak``.
+
+    The loop's right-hand side without the quadrature channels: only the
+    current is refined (the other maxima are the step ends').
+    """
+    _, rec = _loop_rhs(pr.loop.static, lane.top, lane.y_top, pr.loop.traced)
+    best = lane.best
+    raised = jnp.where(lane.peak, jnp.maximum(best.max_u, jnp.abs(rec.u)), best.max_u)
+    return lane._replace(best=best._replace(max_u=raised), peak=jnp.zeros((), bool))
 
 
 def lane_metrics(pr: _Problem, lane: Lane) -> CaseMetrics:

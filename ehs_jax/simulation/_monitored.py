@@ -21,8 +21,19 @@ class Peaks(NamedTuple):
     v: Array    # (2,) the refined component's values there
 
 
-def _vertex_time(t0, t1, t2, v0, v1, v2):
-    """(is v1 a local maximum, time of the top of the parabola through the three points, in [t0, t2])."""
+REFINE_ABOVE = 0.9
+"""A local peak of the refined value is evaluated at its top only where the
+parabola through the last three step ends tops out at this fraction of the
+maximum so far or above: below it, the top cannot raise the maximum unless
+the value is far from smooth there (the parabola is exact to O(h^3) on a
+smooth peak), and there no refinement is accurate.  Most peaks after a
+run's transient are far below its maximum, so most steps skip the extra
+right-hand side."""
+
+
+def _vertex(t0, t1, t2, v0, v1, v2):
+    """(is v1 a local maximum, the time of the top of the parabola through the three points, in [t0, t2],
+    the parabola's value there)."""
     h1, h2 = t1 - t0, t2 - t1
     spaced = (h1 > 0) & (h2 > 0)
     h1s, h2s = jnp.where(spaced, h1, 1.0), jnp.where(spaced, h2, 1.0)
@@ -30,7 +41,13 @@ def _vertex_time(t0, t1, t2, v0, v1, v2):
     c = (d2 - d1) / (h1s + h2s)
     peak = spaced & (v1 >= v0) & (v1 >= v2) & (c < 0)
     cs = jnp.where(peak, c, -1.0)
-    return peak, jnp.clip(t1 - (d1 + cs * h1s) / (2.0 * cs), t0, t2)
+    t_top = jnp.clip(t1 - (d1 + cs * h1s) / (2.0 * cs), t0, t2)
+    return peak, t_top, v0 + d1 * (t_top - t0) + cs * (t_top - t0) * (t_top - t1)
+
+
+def _worth_refining(peak, v_top, best):
+    """Whether a peak is refined (:data:`REFINE_ABOVE`): its parabola reaches REFINE_ABOVE x the maximum so far."""
+    return peak & (v_top >= REFINE_ABOVE * best)
 
 
 def _hermite(t, ta, tb, ya, yb, fa, fb):
@@ -50,11 +67,12 @@ class Monitored(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
     the FSAL evaluation where the solver has one, else evaluated here.
 
     Step ends sample a peak with an error O(h^2).  So where the leaf
-    ``refine`` of the values has a local maximum at a step end, the monitor
-    is also evaluated at the top of the parabola through the last three step
-    ends, on the cubic Hermite interpolant of the solution there: one more
-    vector-field evaluation per step, and a genuine sample of the function
-    (the maxima never exceed its values, up to the interpolant's O(h^4)).
+    ``refine`` of the values has a local maximum at a step end that could
+    raise its maximum (:data:`REFINE_ABOVE`), that value is also evaluated
+    at the top of the parabola through the last three step ends, on the
+    cubic Hermite interpolant of the solution there: a genuine sample of the
+    function (the maximum never exceeds its values, up to the interpolant's
+    O(h^4)).  The other values' maxima are those of the step ends.
     """
 
     solver: dfx.AbstractSolver
@@ -117,12 +135,17 @@ class Monitored(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         best, leaves = self._count(peaks.best, t1, y1, f1)
         v1 = leaves[self.refine]
         (ta, tb), (ya, yb), (fa, fb) = peaks.t, peaks.y, peaks.f
-        is_peak, t_top = _vertex_time(ta, tb, t1, peaks.v[0], peaks.v[1], v1)
+        is_peak, t_top, v_top = _vertex(ta, tb, t1, peaks.v[0], peaks.v[1], v1)
+        flat, treedef = jax.tree_util.tree_flatten(best)
+        is_peak = _worth_refining(is_peak, v_top, flat[self.refine])
         t_top = jnp.where(is_peak, t_top, t1)
         before = t_top < tb
         y_top = jnp.where(before, _hermite(t_top, ta, tb, ya, yb, fa, fb), _hermite(t_top, tb, t1, yb, y1, fb, f1))
-        top, _ = self._count(best, t_top, y_top, self.solver.func(terms, t_top, y_top, args))
-        best = jax.tree_util.tree_map(lambda a, b: jnp.where(is_peak, a, b), top, best)
+        values, active = self.monitor(t_top, y_top, self.solver.func(terms, t_top, y_top, args))
+        at_top = jax.tree_util.tree_leaves(values)[self.refine]
+        on = is_peak & jax.tree_util.tree_leaves(active)[self.refine]
+        flat[self.refine] = jnp.where(on, jnp.maximum(flat[self.refine], at_top), flat[self.refine])
+        best = jax.tree_util.tree_unflatten(treedef, flat)
         shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
         peaks = Peaks(best, shift(peaks.t, t1), shift(peaks.y, y1), shift(peaks.f, f1), shift(peaks.v, v1))
         return y1, y_error, dense_info, (inner, peaks), result

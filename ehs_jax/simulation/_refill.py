@@ -31,6 +31,11 @@ from ._solution import CaseMetrics
 
 __all__ = ["run_queue"]
 
+_AXIS = -1
+"""The lanes' axis in the carried :class:`~._fused.Lane` leaves: the minor one, so that each of a lane's
+state components is a contiguous row across the lanes (measured 11 % faster per iteration than the lanes
+major, docs/history.md)."""
+
 
 class _Saves(NamedTuple):
     """The saved points of the lanes' runs (outside the lanes: a lane's step never copies them)."""
@@ -53,9 +58,11 @@ def _save_points(ts: Array, lanes, saves: _Saves) -> _Saves:
     a single run saves.  Written batch-wide: a loop over the points due
     (usually none or one per step), each a row scatter, where a ``vmap`` of
     a per-lane loop would select the whole (L, n_save, N) buffer per pass.
+    ``lanes`` has the lanes' axis last (:data:`_AXIS`).
     """
     n_save, L = ts.shape[0], saves.i.shape[0]
     rows_of = jnp.arange(L)
+    (ta, tb), (ya, yb), (fa, fb) = lanes.tp, lanes.yp, lanes.fp  # (L,) and (N, L)
 
     def due(i):
         return (i < n_save) & (ts[jnp.minimum(i, n_save - 1)] <= lanes.t)
@@ -64,9 +71,7 @@ def _save_points(ts: Array, lanes, saves: _Saves) -> _Saves:
         i, ys = c
         d = due(i)
         tk = ts[jnp.minimum(i, n_save - 1)]
-        (ta, tb), (ya, yb), (fa, fb) = (lanes.tp[:, 0], lanes.tp[:, 1]), (lanes.yp[:, 0], lanes.yp[:, 1]), \
-            (lanes.fp[:, 0], lanes.fp[:, 1])
-        points = jax.vmap(_hermite)(tk, ta, tb, ya, yb, fa, fb)
+        points = jax.vmap(_hermite, in_axes=(0, 0, 0, 1, 1, 1, 1))(tk, ta, tb, ya, yb, fa, fb)
         ys = ys.at[rows_of, jnp.where(d, i, n_save)].set(points, mode="drop")
         return i + d.astype(jnp.int32), ys
 
@@ -97,14 +102,14 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau, 
         return lane_init(_problem(loop, num, tab), s0), loop.V4_0
 
     idx = jnp.arange(L, dtype=jnp.int32)
-    lanes0, V4_0 = jax.vmap(start)(idx)
+    lanes0, V4_0 = jax.vmap(start, out_axes=(_AXIS, 0))(idx)
     counts0 = jnp.zeros(3, jnp.int32)
     dtype = lanes0.y.dtype
     ts = jnp.asarray(save_ts, dtype) if saving else None
     saves0 = None
     if saving:
-        empty = _Saves(jnp.zeros(L, jnp.int32), jnp.zeros((L, ts.shape[0], lanes0.y.shape[1]), dtype))
-        saves0 = _saves_start(ts, empty, jnp.ones(L, bool), lanes0.y)
+        empty = _Saves(jnp.zeros(L, jnp.int32), jnp.zeros((L, ts.shape[0], lanes0.y.shape[0]), dtype))
+        saves0 = _saves_start(ts, empty, jnp.ones(L, bool), jnp.moveaxis(lanes0.y, _AXIS, 0))
 
     # A lane's problem is rebuilt from its case index at every step (a gather of the case's inputs,
     # fused into the step) rather than carried: a carried bound loop is ~100 leaves per lane through
@@ -113,23 +118,28 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau, 
         loop, _ = bind_case(i)
         return _problem(loop._replace(V4_0=V4), num, tab)
 
+    def on_lanes(f):
+        """f(problem, lane) -> lane, over the lanes."""
+        return jax.vmap(lambda i, v, lane: f(problem_of(i, v), lane), in_axes=(0, 0, _AXIS), out_axes=_AXIS)
+
     def step(idx_, V4_, lanes_, saves, counts):
-        lanes_ = jax.vmap(lambda i, v, lane: advance(problem_of(i, v), lane))(idx_, V4_, lanes_)
+        lanes_ = on_lanes(advance)(idx_, V4_, lanes_)
         # the peak refinement's right-hand side, only where a lane found a peak
         any_peak = jnp.any(lanes_.peak)
-        lanes_ = jax.lax.cond(any_peak, lambda l: jax.vmap(lambda i, v, lane: refine(problem_of(i, v), lane))(idx_, V4_, l),
-                              lambda l: l, lanes_)
+        lanes_ = jax.lax.cond(any_peak, lambda l: on_lanes(refine)(idx_, V4_, l), lambda l: l, lanes_)
         if saving:
             saves = _save_points(ts, lanes_, saves)
         return lanes_, saves, counts + jnp.stack([jnp.ones((), jnp.int32), any_peak.astype(jnp.int32),
                                                   jnp.zeros((), jnp.int32)])
 
     def metrics(idx_, V4_, lanes_):
-        return jax.vmap(lambda i, v, lane: lane_metrics(problem_of(i, v), lane))(idx_, V4_, lanes_)
+        return jax.vmap(lambda i, v, lane: lane_metrics(problem_of(i, v), lane), in_axes=(0, 0, _AXIS))(idx_, V4_,
+                                                                                                       lanes_)
 
     def held(lanes_, saves):
         """(L, n_save, N) each lane's saved points, the rows past its run's end holding its last state."""
-        return jax.vmap(lambda ys, t, y: _hold_after_end(ts, ys, t, y))(saves.ys, lanes_.t, lanes_.y)
+        return jax.vmap(lambda ys, t, y: _hold_after_end(ts, ys, t, y), in_axes=(0, 0, _AXIS))(saves.ys, lanes_.t,
+                                                                                              lanes_.y)
 
     def records(ys):
         """The kept record fields of every case from its saved points ys (n_cases, n_save, N)."""
@@ -158,10 +168,11 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau, 
         pos = next_i + jnp.cumsum(ended.astype(jnp.int32)) - 1
         takes = ended & (pos < n_cases)
         new_idx = jnp.where(takes, pos, idx_).astype(jnp.int32)
-        fresh, fresh_V4 = jax.vmap(start)(new_idx)
-        lanes_, V4_ = _where(takes, (fresh, fresh_V4), (lanes_, V4_))
+        fresh, fresh_V4 = jax.vmap(start, out_axes=(_AXIS, 0))(new_idx)
+        lanes_ = _where(takes, fresh, lanes_)
+        V4_ = jnp.where(takes, fresh_V4, V4_)
         if saving:
-            saves = _saves_start(ts, saves, takes, lanes_.y)
+            saves = _saves_start(ts, saves, takes, jnp.moveaxis(lanes_.y, _AXIS, 0))
         active = jnp.where(ended, takes, active)
         counts = counts + jnp.asarray([0, 0, 1], jnp.int32)
         return lanes_, saves, new_idx, V4_, active, next_i + jnp.sum(ended).astype(jnp.int32), out, ys_out, counts
@@ -177,5 +188,5 @@ def run_queue(bind_case: Callable, n_cases: int, lanes: int, num, tab: Tableau, 
 
 
 def _where(mask, a, b):
-    """a where mask (L,), else b, leaf by leaf (leaves with leading axis L)."""
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(jnp.reshape(mask, mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+    """a where mask (L,), else b, leaf by leaf (leaves with the lanes' axis L last)."""
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(mask, x, y), a, b)
