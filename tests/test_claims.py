@@ -37,7 +37,39 @@ def _tuning_step():
             f"{f['default']['median_s']:.1f} | {f['speedup_default_vs_rk4']:.2f}× |")
 
 
+def _robustness(c):
+    return _json("results/robustness/robustness.json")["scenarios"]["matched"]["controllers"][c]
+
+
+def _um(v):
+    return f"{1e6 * v:.1f}"
+
+
+def _robustness_row(c, label):
+    """The matched study's table row of controller c (docs/results/robustness.md)."""
+    d = _robustness(c)
+    rc, wc = d["diverged_recheck"], d["worst_case"]
+    return (f"| {label} | {_um(d['rms_e']['p50'])} | {_um(d['rms_e']['p95'])} | {_um(d['rms_e']['max'])} | "
+            f"{_um(d['max_e']['p95'])} | {1e3 * d['max_u']['p95']:.1f} | {d['force_limited']} | {rc['n']} | "
+            f"{rc['runaway']} | {rc['force_limited_max_steps']} | {rc['rechecked']} | {rc['still_diverged']} | "
+            f"{rc['max_steps_at_reference']} | {_um(wc['rms_e'])} | {wc['ratio_to_random']:.2f} | {d['wall_s']:.0f} |")
+
+
+def _theorem1a_row(c, label):
+    t = _robustness(c)["theorem1a"]
+    return (f"| {label} | {t['n_clean']} | {t['worst_clean_ratio']:.4f} | {t['n_over']} | {t['still_violated']} | "
+            f"{t['excluded']['force_limited']} | {t['excluded']['failed']} |")
+
+
+ROBUSTNESS_LABELS = {"arc": "ARC", "drc": "DRC", "ac": "AC", "nominal": "nominal", "pid": "PID"}
+
 CLAIMS = {
+    **{f"robustness, {c}": ("docs/results/robustness.md", lambda c=c, label=label: _robustness_row(c, label))
+       for c, label in ROBUSTNESS_LABELS.items()},
+    **{f"Theorem 1 A, {c}": ("docs/results/robustness.md", lambda c=c: _theorem1a_row(c, ROBUSTNESS_LABELS[c]))
+       for c in ("arc", "drc")},
+    "robustness study's wall time": ("docs/results/robustness.md", lambda: (
+        f"{_json('results/robustness/robustness.json')['wall_s'] / 60:.1f} min in all")),
     "engine, matched batch": ("docs/engine.md", lambda: _engine_row("matched", "matched, default gains")),
     "engine, tuning batch": ("docs/engine.md", lambda: _engine_row("tuning", "tuning, campaign's tuned ARC gains")),
     "engine, tuning step": ("docs/engine.md", _tuning_step),
