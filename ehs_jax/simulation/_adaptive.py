@@ -173,6 +173,13 @@ def _loop_rhs(static, t, y, traced):
     return flatten_state(ds), rec
 
 
+def saved_records(loop, ts: Array, ys: Array, keep: tuple) -> dict:
+    """The kept record fields {field: (n_save, ...)} of a run's saved points ys (n_save, N) at the times ts."""
+    static, traced = loop.static, loop.traced
+    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(ts, ys)
+    return {f: getattr(rec, f) for f in keep}
+
+
 def integrands(loop, rec, late) -> Array:
     """(_NQ,) the quadrature channels' integrands from a record (late: 1.0 in the late window, else 0.0)."""
     V4 = loop.V4(rec.V4)
@@ -228,8 +235,7 @@ def run_continuous(loop, s0, num, save_ts: tuple, keep: tuple):
     if not keep:
         return metrics, None
     ys = _hold_after_end(ts, sol.ys[:-1], t_end, y_end)
-    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(ts, ys)
-    return metrics, {f: getattr(rec, f) for f in keep}
+    return metrics, saved_records(loop, ts, ys, keep)
 
 
 class _Carry(NamedTuple):

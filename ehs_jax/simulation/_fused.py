@@ -42,12 +42,12 @@ from jax import Array
 from ..numerics._erk import PIState, Tableau, erk_step, pi_init, pi_update
 from ..plant import PRESSURE_LIMIT_FRACTION
 from ._adaptive import (_ABS_U, _E2, _ESCAPE, _NQ, _V4, _closed_loop, _hold_after_end, _loop_rhs, _Maxima, _metrics,
-                        _scales, integrands)
+                        _scales, integrands, saved_records)
 from ._loop import flatten_state
 from ._monitored import _hermite, _vertex, _worth_refining
 from ._solution import CaseMetrics, Status
 
-__all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics", "run_fused", "saved_records"]
+__all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics", "run_fused"]
 
 RUNAWAY_CURRENT = 1.0
 """A current [A] beyond any physical servovalve (33x the benchmark valve's
@@ -279,13 +279,6 @@ def lane_metrics(pr: _Problem, lane: Lane) -> CaseMetrics:
               ).astype(jnp.int32)
     return _metrics(loop, lane.y[pr.n:], lane.best, final_e, lane.t, status, lane.n_steps,
                     lane.n_rejected)
-
-
-def saved_records(loop, ts: Array, ys: Array, keep: tuple) -> dict:
-    """The kept record fields {field: (n_save, ...)} of a run's saved points ys (n_save, N) at the times ts."""
-    static, traced = loop.static, loop.traced
-    rec = jax.vmap(lambda t, y: _closed_loop(static, t, y, traced)[1])(ts, ys)
-    return {f: getattr(rec, f) for f in keep}
 
 
 def run_fused(loop, s0, num, tab: Tableau, *, save_ts: tuple, keep: tuple):

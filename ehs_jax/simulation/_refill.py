@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from jax import Array
 
 from ..numerics._erk import Tableau
-from ._adaptive import _hold_after_end
-from ._fused import _problem, advance, lane_init, lane_metrics, refine, saved_records
+from ._adaptive import _hold_after_end, saved_records
+from ._fused import _problem, advance, lane_init, lane_metrics, refine
 from ._monitored import _hermite
 from ._solution import CaseMetrics
 
