@@ -164,6 +164,9 @@ MUTATIONS.update({
     # the metrics
     "rms_e_over_the_run": _m("simulation._metrics", "case_metrics", "rms_e=safe_sqrt(e2 / late)", "rms_e=safe_sqrt(e2 / span)",
                              "rms e averaged over the whole run, not the late window", *_QUADRATURE),
+    "rk4_max_e_window": _m("simulation._metrics", "accumulate", "jnp.maximum(acc.max_e, jnp.where(late, abs_e, 0.0))",
+                           "jnp.maximum(acc.max_e, abs_e)", "RK4: max |e| over the whole run, not the late window",
+                           "test_batch.py::test_metrics_match_an_independent_reduction_of_the_full_trajectory"),
     "rms_u_not_root": _m("simulation._metrics", "case_metrics", "rms_u=safe_sqrt(u2 / span)", "rms_u=u2 / span",
                          "rms u without its root", *_QUADRATURE),
     "excess_of_the_applied_current": _m("simulation._metrics", "current_channels",

@@ -148,6 +148,15 @@ def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_res
     m = batch_result.metrics
     np.testing.assert_allclose(m.rms_e[1], np.sqrt(np.mean(e[late] ** 2)), rtol=1e-10)
     np.testing.assert_allclose(m.max_e[1], np.max(np.abs(e[late])), rtol=1e-12)
+    # without trajectory initialization the start-up error exceeds the late window's, and max_e must ignore it
+    # (the start-up is stiff: RK4 needs dt below ~2e-7 s there)
+    case = drift_cases.case(1)
+    sol0 = ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=0.004, solver="rk4",
+                       dt=1e-7, theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
+                       beta_drift=case.beta_drift, t_settle=0.002, save_every=1, init_trajectory=False)
+    e0, late0 = np.abs(np.asarray(sol0.e)), np.asarray(sol0.t) >= 0.002 - 1e-12
+    assert e0[~late0].max() > 1.1 * e0[late0].max()  # measured 0.69 against 0.56 mm
+    np.testing.assert_allclose(sol0.metrics.max_e, e0[late0].max(), rtol=1e-12)
     np.testing.assert_allclose(m.final_e[1], abs(e[-1]), rtol=1e-12)
     np.testing.assert_allclose(m.max_u[1], np.max(np.abs(u)), rtol=1e-12)
     np.testing.assert_allclose(m.rms_u[1], np.sqrt(np.mean(u ** 2)), rtol=1e-10)

@@ -368,8 +368,9 @@ def run_adaptive(loop, s0, num, *, save_ts: tuple, save_every: int, keep: tuple)
     if loop.sampled:
         return run_sampled(loop, s0, num, save_every, keep)
     tab = num.fused_tableau()
-    if tab is not None:
-        from ._fused import run_fused
+    if tab is not None:  # one lane of the refilled batch's loop: a run steps as it would in any batch
+        from ._refill import run_queue
 
-        return run_fused(loop, s0, num, tab, save_ts=save_ts, keep=keep)
+        metrics, kept, _ = run_queue(lambda i: (loop, s0), 1, 1, num, tab, save_ts=save_ts, keep=keep)
+        return jax.tree_util.tree_map(lambda a: a[0], (metrics, kept))
     return run_continuous(loop, s0, num, save_ts, keep)

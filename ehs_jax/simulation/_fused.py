@@ -5,9 +5,10 @@ differentiated in reverse mode (plain runs, ``jvp``/``jacfwd``; reverse mode
 keeps ``diffeqsolve``'s checkpointed adjoint, :mod:`._adaptive`).  A run is a
 :class:`Lane`, advanced by :func:`advance` (the stages, the error norm, the PI
 update, the metrics and the status checks, straight-line code) and
-:func:`refine` (the peak refinement of max |u|).  A single run loops over
-them; a batch (:mod:`._refill`) advances many lanes at once and refills a lane
-whose case has ended with the next case of a queue.
+:func:`refine` (the peak refinement of max |u|).  Runs advance as lanes
+(:mod:`._refill`): a batch advances many at once and refills a lane whose
+case has ended with the next case of a queue; a single run is a batch of one
+lane, so a case's steps are the same code wherever it runs.
 
 What a step does is what the ``diffeqsolve`` engine does, with the same
 tableau (diffrax's), error norm and PI rule (:mod:`ehs_jax.numerics._erk`):
@@ -41,13 +42,12 @@ from jax import Array
 
 from ..numerics._erk import PIState, Tableau, erk_step, pi_init, pi_update
 from ..plant import PRESSURE_LIMIT_FRACTION
-from ._adaptive import (_ABS_U, _E2, _ESCAPE, _NQ, _V4, _closed_loop, _hold_after_end, _loop_rhs, _Maxima, _metrics,
-                        _scales, integrands, saved_records)
+from ._adaptive import _ABS_U, _E2, _ESCAPE, _NQ, _V4, _closed_loop, _loop_rhs, _Maxima, _metrics, _scales, integrands
 from ._loop import flatten_state
 from ._monitored import _hermite, _vertex, _worth_refining
 from ._solution import CaseMetrics, Status
 
-__all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics", "run_fused"]
+__all__ = ["RUNAWAY_CURRENT", "Lane", "lane_init", "advance", "refine", "lane_metrics"]
 
 RUNAWAY_CURRENT = 1.0
 """A current [A] beyond any physical servovalve (33x the benchmark valve's
@@ -80,8 +80,6 @@ class Lane(NamedTuple):
     top: Array        # () the time of a peak found by the last step's advance (refine evaluates it)
     y_top: Array      # (N,) the interpolated state there
     peak: Array       # bool: refine has a peak to evaluate
-    save_i: Array     # int32 the next saved point
-    ys: Array | None  # (n_save, N) saved points, or None
 
 
 class _Problem(NamedTuple):
@@ -94,16 +92,14 @@ class _Problem(NamedTuple):
     n: int        # loop state size (the error norm's components)
     nx: int
     scales: Array
-    save_ts: Array | None
 
 
-def _problem(loop, num, tab: Tableau, save_ts: tuple = ()) -> _Problem:
-    """What :func:`advance` needs of a bound loop (one per configuration; a batch builds one per lane)."""
+def _problem(loop, num, tab: Tableau) -> _Problem:
+    """What :func:`advance` needs of a bound loop (a batch builds one per lane)."""
     nx, dtype = loop.static.nx, loop.traced.x0.dtype
     scales = _scales(loop)
     atol = num.atol * jnp.concatenate([scales, jnp.ones(_NQ, dtype)])
-    ts = jnp.asarray(save_ts, dtype) if save_ts else None
-    return _Problem(loop, tab, num, atol, scales.shape[0], nx, scales, ts)
+    return _Problem(loop, tab, num, atol, scales.shape[0], nx, scales)
 
 
 def _field(pr: _Problem):
@@ -171,31 +167,10 @@ def lane_init(pr: _Problem, s0) -> Lane:
     values, active = _monitor(pr, t0, y0, f0)
     best = jax.tree_util.tree_map(lambda v, a: jnp.where(a, v, jnp.zeros_like(v)), values, active)
     pair = lambda a: jnp.stack([a, a])  # noqa: E731
-    ys, save_i = None, jnp.zeros((), jnp.int32)
-    if pr.save_ts is not None:
-        first = pr.save_ts[0] <= t0
-        ys = jnp.zeros((pr.save_ts.shape[0], y0.shape[0]), dtype).at[0].set(jnp.where(first, y0, 0.0))
-        save_i = first.astype(jnp.int32)
     zero_i = jnp.zeros((), jnp.int32)
     h0 = jnp.minimum(jnp.asarray(num.dt0, dtype), float(loop.static.t_final))
     return Lane(t0, y0, f0, rec0.e, h0, pi_init(dtype), best, pair(t0), pair(y0), pair(f0), pair(values.max_u),
-                zero_i, zero_i, zero_i, jnp.zeros((), bool), t0, y0, jnp.zeros((), bool), save_i, ys)
-
-
-def _save(pr: _Problem, lane: Lane, t0, y0, f0, t1, y1, f1) -> tuple[Array, Array]:
-    """Saved points in (t0, t1] interpolated on the step (cubic Hermite in y, f at its ends)."""
-    ts, n_save = pr.save_ts, pr.save_ts.shape[0]
-
-    def more(c):
-        i, _ = c
-        return (i < n_save) & (ts[jnp.minimum(i, n_save - 1)] <= t1)
-
-    def put(c):
-        i, ys = c
-        return i + 1, ys.at[i].set(_hermite(ts[i], t0, t1, y0, y1, f0, f1))
-
-    i, ys = jax.lax.while_loop(more, put, (lane.save_i, lane.ys))
-    return i, ys
+                zero_i, zero_i, zero_i, jnp.zeros((), bool), t0, y0, jnp.zeros((), bool))
 
 
 def advance(pr: _Problem, lane: Lane) -> Lane:
@@ -220,7 +195,6 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     # the channels by the same weights as the loop state
     q1 = y[n:] + h * jnp.tensordot(jnp.asarray(pr.tab.b, y.dtype), jnp.concatenate([g0[None], g]), axes=1)
     y1, f1 = jnp.concatenate([x1, q1]), jnp.concatenate([dx1, g[-1]])
-    f0 = jnp.concatenate([lane.f[:n], g0])
     # diffrax's error scale (a NaN trial state falls back to y0) and the norm over the loop state
     y1_scale = jnp.where(jnp.any(jnp.isnan(x1)), y[:n], x1)
     scaled = x_err / (pr.atol[:n] + jnp.maximum(jnp.abs(y[:n]), jnp.abs(y1_scale)) * num.rtol)
@@ -238,7 +212,6 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     top = jnp.where(is_peak, top, t1)
     y_top = jnp.where(top < tb, _hermite(top, ta, tb, ya, yb, fa, fb), _hermite(top, tb, t1, yb, y1, fb, f1))
     shift = lambda old, new: jnp.stack([old[1], new])  # noqa: E731
-    save_i, ys = (lane.save_i, lane.ys) if pr.save_ts is None else _save(pr, lane, t, y, f0, t1, y1, f1)
     escaped = jnp.any(jnp.abs(y1[:nx]) > _ESCAPE * pr.scales[:nx])
     emptied = loop.chamber_empty(y1[:nx])
     diverged = (jnp.abs(e1) > traced.e_max) | escaped | emptied
@@ -248,7 +221,7 @@ def advance(pr: _Problem, lane: Lane) -> Lane:
     n_steps = lane.n_steps + 1
     ended = diverged | runaway | (t1 >= t_final)
     stepped = Lane(t1, y1, f1, e1, h_next, pi, best, shift(lane.tp, t1), shift(lane.yp, y1), shift(lane.fp, f1),
-                   shift(lane.vp, values.max_u), n_steps, lane.n_rejected, status, ended, top, y_top, is_peak, save_i, ys)
+                   shift(lane.vp, values.max_u), n_steps, lane.n_rejected, status, ended, top, y_top, is_peak)
     rejected = lane._replace(h=h_next, pi=pi, n_rejected=lane.n_rejected + 1, peak=jnp.zeros((), bool))
     new = _select(accept, stepped, rejected)
     # the step budget counts accepted and rejected steps, as diffrax's max_steps
@@ -279,19 +252,3 @@ def lane_metrics(pr: _Problem, lane: Lane) -> CaseMetrics:
               ).astype(jnp.int32)
     return _metrics(loop, lane.y[pr.n:], lane.best, final_e, lane.t, status, lane.n_steps,
                     lane.n_rejected)
-
-
-def run_fused(loop, s0, num, tab: Tableau, *, save_ts: tuple, keep: tuple):
-    """(CaseMetrics, kept trajectories or None) of one continuous-control run on the fused engine."""
-    pr = _problem(loop, num, tab, save_ts if keep else ())
-    lane = lane_init(pr, s0)
-
-    def body(lane):
-        lane = advance(pr, lane)
-        return jax.lax.cond(lane.peak, lambda l: refine(pr, l), lambda l: l, lane)
-
-    lane = jax.lax.while_loop(lambda l: ~l.done, body, lane)
-    metrics = lane_metrics(pr, lane)
-    if not keep:
-        return metrics, None
-    return metrics, saved_records(loop, pr.save_ts, _hold_after_end(pr.save_ts, lane.ys, lane.t, lane.y), keep)
