@@ -102,10 +102,10 @@ def batch_result(drift_cases):
                         solver="rk4")
 
 
-def _single(case, u_limit=0.03, **kw):
-    return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=T_FINAL, solver="rk4", dt=SETUP.dt,
+def _single(case, u_limit=0.03, *, t_final=T_FINAL, dt=SETUP.dt, t_settle=T_SETTLE, **kw):
+    return ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=t_final, solver="rk4", dt=dt,
                        theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
-                       beta_drift=case.beta_drift, t_settle=T_SETTLE, u_limit=u_limit, **kw)
+                       beta_drift=case.beta_drift, t_settle=t_settle, u_limit=u_limit, **kw)
 
 
 def test_run_batch_equals_a_loop_of_single_simulations(batch_result, drift_cases):
@@ -150,10 +150,7 @@ def test_metrics_match_an_independent_reduction_of_the_full_trajectory(batch_res
     np.testing.assert_allclose(m.max_e[1], np.max(np.abs(e[late])), rtol=1e-12)
     # without trajectory initialization the start-up error exceeds the late window's, and max_e must ignore it
     # (the start-up is stiff: RK4 needs dt below ~2e-7 s there)
-    case = drift_cases.case(1)
-    sol0 = ej.simulate(case.plant, SETUP.model, SETUP.gains, SETUP.bounds, SETUP.ref, t_final=0.004, solver="rk4",
-                       dt=1e-7, theta_hat0=case.theta_hat0, disturbance=case.disturbance, x0=case.x0,
-                       beta_drift=case.beta_drift, t_settle=0.002, save_every=1, init_trajectory=False)
+    sol0 = _single(drift_cases.case(1), t_final=0.004, dt=1e-7, t_settle=0.002, save_every=1, init_trajectory=False)
     e0, late0 = np.abs(np.asarray(sol0.e)), np.asarray(sol0.t) >= 0.002 - 1e-12
     assert e0[~late0].max() > 1.1 * e0[late0].max()  # measured 0.69 against 0.56 mm
     np.testing.assert_allclose(sol0.metrics.max_e, e0[late0].max(), rtol=1e-12)
