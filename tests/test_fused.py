@@ -90,6 +90,28 @@ def test_tableau_of_other_solvers_is_none():
     assert tableau_of(dfx.Tsit5()).name == "tsit5"
 
 
+
+def test_the_monitor_wraps_an_implicit_solver_transparently():
+    """Kvaerno5 (implicit) under the diffeqsolve engine's Monitored wrapper: the same steps and end as unwrapped,
+    and the maximum of |y0| over the step ends against SciPy's Radau on the same problem."""
+    from scipy.integrate import solve_ivp
+
+    from ehs_jax.simulation._monitored import Monitored
+
+    y0 = jnp.array([2.0, 0.0])
+    monitor = lambda t, y, f: ((jnp.abs(y[0]), jnp.abs(f[1])), (True, True))  # noqa: E731
+    kw = dict(t0=0.0, t1=3.0, dt0=0.01, y0=y0, stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8),
+              saveat=dfx.SaveAt(t1=True, solver_state=True), max_steps=100_000)
+    term = dfx.ODETerm(lambda t, y, a: _van_der_pol(t, y))
+    plain = dfx.diffeqsolve(term, dfx.Kvaerno5(), **kw)
+    wrapped = dfx.diffeqsolve(term, Monitored(dfx.Kvaerno5(), monitor, refine=0), **kw)
+    np.testing.assert_array_equal(np.asarray(wrapped.ys), np.asarray(plain.ys))
+    assert int(wrapped.stats["num_steps"]) == int(plain.stats["num_steps"])
+    ref = solve_ivp(lambda t, y: np.asarray(_van_der_pol(t, jnp.asarray(y))), (0.0, 3.0), np.asarray(y0),
+                    method="Radau", rtol=1e-11, atol=1e-11, dense_output=True)
+    expected = np.max(np.abs(ref.sol(np.linspace(0.0, 3.0, 30001))[0]))
+    assert float(wrapped.solver_state[1].best[0]) == pytest.approx(expected, rel=1e-6)
+
 @pytest.fixture(scope="module")
 def setup():
     return ej.default_setup()

@@ -96,6 +96,12 @@ class Monitored(dfx.AbstractAdaptiveSolver, dfx.AbstractWrappedSolver):
         # read by diffrax's adjoints (which see the wrapped Runge-Kutta solver through isinstance)
         return getattr(self.solver, "scan_kind", "lax")
 
+    @property
+    def root_finder(self):
+        # an implicit solver's (Kvaerno5's): isinstance(self, AbstractImplicitSolver) follows the wrapped
+        # solver, and diffeqsolve then sets the root finder's tolerances from the step-size controller's
+        return self.solver.root_finder
+
     def order(self, terms):
         return self.solver.order(terms)
 
