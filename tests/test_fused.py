@@ -90,7 +90,6 @@ def test_tableau_of_other_solvers_is_none():
     assert tableau_of(dfx.Tsit5()).name == "tsit5"
 
 
-
 def test_the_monitor_wraps_an_implicit_solver_transparently():
     """Kvaerno5 (implicit) under the diffeqsolve engine's Monitored wrapper: the same steps and end as unwrapped,
     and the maximum of |y0| over the step ends against SciPy's Radau on the same problem."""
@@ -111,6 +110,7 @@ def test_the_monitor_wraps_an_implicit_solver_transparently():
                     method="Radau", rtol=1e-11, atol=1e-11, dense_output=True)
     expected = np.max(np.abs(ref.sol(np.linspace(0.0, 3.0, 30001))[0]))
     assert float(wrapped.solver_state[1].best[0]) == pytest.approx(expected, rel=1e-6)
+
 
 @pytest.fixture(scope="module")
 def setup():
